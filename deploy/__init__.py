@@ -1,0 +1,2 @@
+"""Launching zenav: the ``zenav`` command line, the local launcher, configuration files
+and multi-machine templates."""

@@ -1,0 +1,61 @@
+"""The ``zenav`` command line.
+
+Each sub-command lives in the package of the role it runs and exposes two functions:
+``add_arguments(parser)`` and ``run(args) -> int``. Only the module of the chosen
+command is imported, so ``zenav --help`` and light commands start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "config": ("deploy.config_cli", "print the default run configuration (every key documented)"),
+    "world": ("actors.world_cli", "look at a world: top-down map, camera frame and depth"),
+}
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``--config FILE`` / repeatable ``--set section.key=value`` pair every role takes."""
+    parser.add_argument("--config", metavar="FILE", help="run configuration (TOML)")
+    parser.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                        dest="overrides", help="override one config key (repeatable)")
+
+
+def _top_help() -> str:
+    width = max(map(len, COMMANDS))
+    rows = "\n".join(f"  {n:<{width}}  {h}" for n, (_, h) in COMMANDS.items())
+    return (f"usage: zenav COMMAND [options]\n\ncommands:\n{rows}\n\n"
+            "`zenav COMMAND --help` shows a command's options.")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_top_help())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"zenav: unknown command {name!r}\n\n{_top_help()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"zenav {name}", description=COMMANDS[name][1])
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    from protocol.config import ConfigError
+
+    try:
+        return int(module.run(args) or 0)
+    except ConfigError as exc:
+        print(f"zenav {name}: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,321 @@
+"""The run configuration: one TOML file that every zenav process reads.
+
+Each section is a dataclass whose defaults are the paper's values (Tran & Ly, see
+DESIGN.md section 1) or, where the paper is silent, a documented choice. A field's
+``metadata`` may carry ``min`` / ``max`` (inclusive) and ``choices``; loading checks
+types and ranges and names the offending key and file in the error.
+
+Usage::
+
+    cfg = load_config("deploy/default.toml", ["actors.count=4", "env.obs=camera"])
+    cfg.actors.count  # 4
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is wrong; the message names key and source."""
+
+
+def _f(default: Any, doc: str, *, min: float | None = None, max: float | None = None,
+       choices: tuple | None = None) -> Any:
+    """A dataclass field with a docstring and optional range / choice constraints."""
+    meta = {"doc": doc, "min": min, "max": max, "choices": choices}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class RunSection:
+    name: str = _f("zenav", "run name; every key expression lives under zenav/<name>/")
+    seed: int = _f(0, "base random seed; actor i uses seed + i", min=0)
+    run_dir: str = _f("runs/latest", "where checkpoints, run.mcap and summary.json go")
+
+
+@dataclass
+class ZenohSection:
+    mode: str = _f("peer", "zenoh session mode of non-router processes",
+                   choices=("peer", "client"))
+    connect: list[str] = _f([], "endpoints to connect to, e.g. tcp/10.0.0.1:7447")
+    listen: list[str] = _f([], "endpoints the router listens on (zenav up: loopback)")
+    multicast_scouting: bool = _f(False, "multicast discovery; off so nothing leaves the host")
+    config_file: str = _f("", "optional zenoh JSON5 config merged first (TLS, ACL)")
+
+
+@dataclass
+class EnvSection:
+    world: str = _f("env2", "built-in world (env1, env2, eval1, eval2) or scenario file")
+    obs: str = _f("laser", "range source", choices=("laser", "camera"))
+    n_beams: int = _f(10, "ranges in the observation (paper: 10)", min=1, max=360)
+    fov_deg: float = _f(180.0, "laser field of view, degrees (Tai et al.: -90..+90)",
+                        min=1.0, max=360.0)
+    range_min_m: float = _f(0.12, "laser minimum range (LDS-01)", min=0.0)
+    range_max_m: float = _f(3.5, "laser maximum range (LDS-01)", min=0.1, max=100.0)
+    laser_noise_std_m: float = _f(0.0, "Gaussian noise added to each range", min=0.0)
+    v_min: float = _f(0.0, "linear speed at action -1, m/s")
+    v_max: float = _f(0.22, "linear speed at action +1, m/s (Burger max)", min=0.0)
+    w_max: float = _f(2.0, "angular speed at action +-1, rad/s", min=0.0)
+    control_dt_s: float = _f(0.1, "seconds between actions", min=0.005, max=2.0)
+    physics_dt_s: float = _f(0.02, "fixed physics step, seconds", min=0.0005, max=0.1)
+    max_episode_steps: int = _f(1000, "time limit (truncation) in control steps", min=1)
+    goal_tolerance_m: float = _f(0.2, "c_d: goal reached when distance <= this", min=0.01)
+    r_arrive: float = _f(150.0, "reward on reaching a goal (paper)")
+    r_collision: float = _f(-200.0, "reward on a collision (paper)")
+    c_r: float = _f(500.0, "progress reward factor (paper)")
+    camera_width: int = _f(128, "camera image width, pixels", min=8, max=4096)
+    camera_height: int = _f(96, "camera image height, pixels", min=8, max=4096)
+    camera_hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",
+                                min=10.0, max=170.0)
+    depth_backend: str = _f("service", "camera-mode range source: the depth service over "
+                            "Zenoh, or the ground-truth 'oracle' depth row",
+                            choices=("service", "oracle"))
+    start_jitter_m: float = _f(0.0, "uniform jitter of the start position", min=0.0)
+
+
+@dataclass
+class ActorsSection:
+    count: int = _f(2, "number of actor processes", min=1, max=1024)
+    first_id: int = _f(0, "id of the first actor; ids never collide across machines", min=0)
+    batch_size: int = _f(64, "transitions per published batch", min=1, max=65536)
+    max_delay_s: float = _f(0.25, "publish a partial batch after this long", min=0.0)
+    random_steps: int = _f(1000, "act uniformly at random until this many steps and "
+                           "weights have arrived", min=0)
+    restart: bool = _f(True, "zenav up restarts an actor that died")
+    threads: int = _f(1, "torch / BLAS threads per actor", min=1)
+
+
+@dataclass
+class LearnerSection:
+    algo: str = _f("sac", "learning algorithm", choices=("sac", "ddpg"))
+    device: str = _f("cpu", "torch device", choices=("cpu", "cuda"))
+    threads: int = _f(1, "torch intra-op threads of the learner", min=1)
+    replay_capacity: int = _f(100_000, "replay buffer size (paper)", min=1)
+    batch_size: int = _f(128, "minibatch size (paper)", min=1)
+    warmup_steps: int = _f(1000, "transitions in the buffer before the first update", min=0)
+    utd_ratio: float = _f(1.0, "gradient updates per received transition", min=0.0)
+    broadcast_every: int = _f(200, "broadcast weights every K updates", min=1)
+    checkpoint_every_s: float = _f(120.0, "periodic checkpoint interval", min=1.0)
+    save_replay: bool = _f(True, "store the replay buffer in checkpoints")
+    warm_start: str = _f("", "MCAP file whose transitions fill the buffer first")
+
+
+@dataclass
+class SACSection:
+    hidden: list[int] = _f([256, 256], "hidden layer widths of actor and critics")
+    activation: str = _f("relu", "hidden activation", choices=("relu", "elu", "tanh"))
+    lr_actor: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
+    lr_critic: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
+    lr_alpha: float = _f(1e-4, "Adam learning rate of log alpha", min=0.0)
+    gamma: float = _f(0.99, "discount (Haarnoja et al.)", min=0.0, max=1.0)
+    tau: float = _f(0.005, "Polyak factor of target networks (Haarnoja et al.)",
+                    min=0.0, max=1.0)
+    alpha: float = _f(0.2, "initial / fixed entropy temperature", min=0.0)
+    autotune_alpha: bool = _f(True, "tune alpha toward target_entropy")
+    target_entropy: float = _f(-2.0, "target entropy, -|A| (Haarnoja et al.)")
+
+
+@dataclass
+class DDPGSection:
+    hidden: list[int] = _f([512, 512, 512], "hidden widths (Tai et al.: 3 x 512)")
+    activation: str = _f("relu", "hidden activation", choices=("relu", "elu", "tanh"))
+    lr_actor: float = _f(1e-4, "Adam learning rate (paper / Tai et al.)", min=0.0)
+    lr_critic: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
+    gamma: float = _f(0.99, "discount", min=0.0, max=1.0)
+    tau: float = _f(0.005, "Polyak factor of target networks", min=0.0, max=1.0)
+    noise: str = _f("gaussian", "exploration noise", choices=("gaussian", "ou"))
+    noise_std: float = _f(0.2, "noise scale in action units [-1, 1]", min=0.0)
+    ou_theta: float = _f(0.15, "Ornstein-Uhlenbeck mean reversion", min=0.0)
+
+
+@dataclass
+class DepthSection:
+    model: str = _f("small", "network variant", choices=("small", "resnet18"))
+    weights: str = _f("", "checkpoint file or monodepth2 folder; empty = shipped default")
+    device: str = _f("cpu", "torch device of the depth service", choices=("cpu", "cuda"))
+    threads: int = _f(1, "torch threads of the depth service", min=1)
+    max_batch: int = _f(8, "frames per forward pass", min=1, max=1024)
+    max_wait_ms: float = _f(5.0, "wait this long to fill a batch", min=0.0)
+    timeout_s: float = _f(5.0, "actor's query timeout before it retries", min=0.01)
+    row_band: int = _f(1, "rows sampled around the middle row (1 = the paper)", min=1)
+    min_depth_m: float = _f(0.1, "disp_to_depth minimum depth", min=0.0)
+    max_depth_m: float = _f(100.0, "disp_to_depth maximum depth", min=0.0)
+
+
+@dataclass
+class RecorderSection:
+    enabled: bool = _f(True, "zenav up records zenav/<run>/** to run.mcap")
+    path: str = _f("", "output file; empty = RUN_DIR/run.mcap")
+    chunk_size: int = _f(262_144, "MCAP chunk size in bytes", min=1024)
+    flush_interval_s: float = _f(1.0, "close a chunk at least this often", min=0.01)
+    camera_every: int = _f(10, "record every k-th camera frame as CompressedImage", min=1)
+
+
+@dataclass
+class RunConfig:
+    run: RunSection = field(default_factory=RunSection)
+    zenoh: ZenohSection = field(default_factory=ZenohSection)
+    env: EnvSection = field(default_factory=EnvSection)
+    actors: ActorsSection = field(default_factory=ActorsSection)
+    learner: LearnerSection = field(default_factory=LearnerSection)
+    sac: SACSection = field(default_factory=SACSection)
+    ddpg: DDPGSection = field(default_factory=DDPGSection)
+    depth: DepthSection = field(default_factory=DepthSection)
+    recorder: RecorderSection = field(default_factory=RecorderSection)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return dataclasses.asdict(self)
+
+    def hash(self) -> str:
+        """Short stable hash of the whole configuration (stamped on exported policies)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def to_toml(self) -> str:
+        """The configuration as TOML text that :func:`load_config` reads back."""
+        lines: list[str] = []
+        for section, values in self.to_dict().items():
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+            lines.append("")
+        return "\n".join(lines)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def _check_value(value: Any, hint: Any, fld: dataclasses.Field, where: str) -> Any:
+    """Check one value against its type hint and constraints; return it (coerced)."""
+    origin = typing.get_origin(hint)
+    if origin is list:
+        (item_hint,) = typing.get_args(hint)
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        return [_check_scalar(v, item_hint, fld, f"{where}[{i}]") for i, v in enumerate(value)]
+    return _check_scalar(value, hint, fld, where)
+
+
+def _check_scalar(value: Any, hint: Any, fld: dataclasses.Field, where: str) -> Any:
+    ok = {
+        bool: isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool),
+        float: isinstance(value, (int, float)) and not isinstance(value, bool),
+        str: isinstance(value, str),
+    }[hint]
+    if not ok:
+        raise ConfigError(f"{where}: expected {hint.__name__}, got "
+                          f"{type(value).__name__} {value!r}")
+    if hint is float:
+        value = float(value)
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ConfigError(f"{where}: must be finite, got {value!r}")
+    meta = fld.metadata
+    if meta.get("choices") and value not in meta["choices"]:
+        raise ConfigError(f"{where}: {value!r} is not one of {list(meta['choices'])}")
+    if meta.get("min") is not None and value < meta["min"]:
+        raise ConfigError(f"{where}: {value!r} is below the minimum {meta['min']}")
+    if meta.get("max") is not None and value > meta["max"]:
+        raise ConfigError(f"{where}: {value!r} is above the maximum {meta['max']}")
+    return value
+
+
+def _apply(cfg: RunConfig, data: dict[str, Any], source: str) -> None:
+    """Overlay a parsed TOML mapping onto ``cfg`` in place, validating every key."""
+    sections = {f.name: f for f in dataclasses.fields(cfg)}
+    for sname, svalues in data.items():
+        if sname not in sections:
+            raise ConfigError(f"{source}: unknown section [{sname}]; known: {sorted(sections)}")
+        if not isinstance(svalues, dict):
+            raise ConfigError(f"{source}: [{sname}] must be a table")
+        section = getattr(cfg, sname)
+        hints = typing.get_type_hints(type(section))
+        fields = {f.name: f for f in dataclasses.fields(section)}
+        for key, value in svalues.items():
+            where = f"{source}: {sname}.{key}"
+            if key not in fields:
+                raise ConfigError(f"{where}: unknown key; known keys of [{sname}]: "
+                                  f"{sorted(fields)}")
+            setattr(section, key, _check_value(value, hints[key], fields[key], where))
+    _check_cross(cfg, source)
+
+
+def _check_cross(cfg: RunConfig, source: str) -> None:
+    e = cfg.env
+    if e.range_min_m >= e.range_max_m:
+        raise ConfigError(f"{source}: env.range_min_m must be below env.range_max_m")
+    if e.v_min > e.v_max:
+        raise ConfigError(f"{source}: env.v_min must not exceed env.v_max")
+    if e.physics_dt_s > e.control_dt_s:
+        raise ConfigError(f"{source}: env.physics_dt_s must not exceed env.control_dt_s")
+    for name in ("sac", "ddpg"):
+        if not getattr(cfg, name).hidden or min(getattr(cfg, name).hidden) < 1:
+            raise ConfigError(f"{source}: {name}.hidden needs at least one positive width")
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """Parse ``section.key=value``; the value is TOML (``4``, ``true``, ``[1, 2]``,
+    ``"x"``) or, failing that, a bare string (``env.world=env1``)."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    lhs, raw = text.split("=", 1)
+    section, key = lhs.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, key, value
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> RunConfig:
+    """Defaults, then the TOML file at ``path`` (if any), then ``--set`` overrides."""
+    cfg = RunConfig()
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: config file not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        _apply(cfg, data, str(p))
+    for text in overrides:
+        section, key, value = parse_override(text)
+        _apply(cfg, {section: {key: value}}, f"--set {text}")
+    return cfg
+
+
+def describe() -> str:
+    """Every key with its default and documentation, as commented TOML."""
+    lines: list[str] = []
+    for sf in dataclasses.fields(RunConfig):
+        lines.append(f"[{sf.name}]")
+        section = sf.default_factory()  # type: ignore[misc]
+        for f in dataclasses.fields(section):
+            lines.append(f"# {f.metadata['doc']}")
+            lines.append(f"{f.name} = {_toml_value(getattr(section, f.name))}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+__all__ = ["ConfigError", "RunConfig", "load_config", "parse_override", "describe"] + [
+    n for n, v in dict(globals()).items() if isinstance(v, type) and n.endswith("Section")
+]
