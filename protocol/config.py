@@ -112,7 +112,7 @@ class LearnerSection:
 
 @dataclass
 class SACSection:
-    hidden: list[int] = _f([256, 256], "hidden layer widths of actor and critics")
+    hidden: list[int] = _f([256, 256], "hidden layer widths of actor and critics", min=1)
     activation: str = _f("relu", "hidden activation", choices=("relu", "elu", "tanh"))
     lr_actor: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
     lr_critic: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
@@ -127,7 +127,7 @@ class SACSection:
 
 @dataclass
 class DDPGSection:
-    hidden: list[int] = _f([512, 512, 512], "hidden widths (Tai et al.: 3 x 512)")
+    hidden: list[int] = _f([512, 512, 512], "hidden widths (Tai et al.: 3 x 512)", min=1)
     activation: str = _f("relu", "hidden activation", choices=("relu", "elu", "tanh"))
     lr_actor: float = _f(1e-4, "Adam learning rate (paper / Tai et al.)", min=0.0)
     lr_critic: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
