@@ -77,7 +77,7 @@ class EnvSection:
     camera_height: int = _f(96, "camera image height, pixels", min=8, max=4096)
     camera_hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",
                                 min=10.0, max=170.0)
-    depth_backend: str = _f("service", "camera-mode range source: the depth service over "
+    depth_backend: str = _f("oracle", "camera-mode range source: the depth service over "
                             "Zenoh, or the ground-truth 'oracle' depth row",
                             choices=("service", "oracle"))
     start_jitter_m: float = _f(0.0, "uniform jitter of the start position", min=0.0)
