@@ -8,11 +8,13 @@ Variants (same block structure, see :data:`VARIANTS`):
 - ``"small"`` (the shipped default): every layer at 1/4 of the channels, input
   128 x 96, the simulator camera's own resolution (``env.camera_width`` x
   ``env.camera_height``), so no detail is invented or thrown away by resizing.
-  Measured on this project's 2-core CPU (torch 2.13, 1 thread, see
-  ``bench/depth_model.py``): 0.90 M parameters vs 14.3 M, forward ~4 ms vs ~380 ms
-  per frame, which makes training on tens of thousands of simulator frames and serving
-  several actors practical on a CPU-only machine; its fp32 checkpoint is 3.6 MB
-  (the issue ships <= 10 MB; width 1/2 would be 14 MB).
+  Measured on this project's 2-core CPU (torch 2.13, 1 thread,
+  ``python -m depth_service.model_stats``): 0.90 M parameters vs 14.3 M; forward
+  5 ms vs 181 ms for one frame, 25 ms vs 1.7 s for a batch of 8 (~35-70x the frames/s),
+  which makes training on thousands of simulator frames and serving several actors
+  practical on a CPU-only machine. Its fp32 checkpoint is 3.6 MB (the issue ships
+  <= 10 MB); width 1/2 would be 14 MB and 2-3x slower: the choice to revisit if the
+  trained small model misses depth-eval's targets.
 
 Units: the network outputs a sigmoid disparity ``disp`` in (0, 1);
 :func:`disp_to_depth` maps it to depth in [min_depth, max_depth] exactly as monodepth2;
@@ -87,7 +89,7 @@ class DepthNet(nn.Module):
         self.scale, self.min_depth, self.max_depth = float(scale), float(min_depth), float(max_depth)
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        """rgb float (B, 3, H, W) in [0, 1], H and W multiples of 32 -> disp (B, 1, H, W)."""
+        """rgb float (B, 3, H, W) in [0, 1], H, W multiples of 32, >= 64 -> disp (B, 1, H, W)."""
         return self.forward_all_scales(rgb)[0]
 
     def forward_all_scales(self, rgb: torch.Tensor) -> list[torch.Tensor]:
@@ -110,9 +112,10 @@ class DepthNet(nn.Module):
 
 
 def check_input_size(height: int, width: int) -> None:
-    """The encoder downsamples 5 times: the input must be a multiple of 32 each way."""
-    if height < 32 or width < 32 or height % 32 or width % 32:
-        raise ValueError(f"input size must be multiples of 32 (>= 32), got {height}x{width} "
+    """The encoder downsamples 5 times: the input must be a multiple of 32 each way, and
+    at least 64 so the stride-32 feature map is 2 pixels wide for reflection padding."""
+    if height < 64 or width < 64 or height % 32 or width % 32:
+        raise ValueError(f"input size must be multiples of 32 and >= 64, got {height}x{width} "
                          "(H x W)")
 
 

@@ -96,15 +96,18 @@ def _check_dataset(frames_rgb: np.ndarray, frames_depth: np.ndarray) -> None:
         raise ValueError("no frames to train on")
 
 
-def _initial_model(variant: str, init_weights: str | None, **limits: float) -> DepthNet:
+def _initial_model(variant: str, init_weights: str | None, input_size: tuple[int, int] | None,
+                   **limits: float) -> DepthNet:
+    height, width = input_size if input_size is not None else (None, None)
+    fresh = build_depth_net(variant, height=height, width=width, **limits)
     if init_weights is None:
-        return build_depth_net(variant, **limits)
+        return fresh
     model = load_depth_weights(init_weights)
     want = VARIANTS[variant]
     if model.encoder.width_mult != want.width_mult:
         raise ValueError(f"init_weights {init_weights} has width x{model.encoder.width_mult:g}, "
                          f"variant {variant!r} needs x{want.width_mult:g}")
-    model.variant, model.height, model.width = variant, want.height, want.width
+    model.variant, model.height, model.width = fresh.variant, fresh.height, fresh.width
     model.min_depth, model.max_depth = limits["min_depth"], limits["max_depth"]
     return model
 
@@ -112,7 +115,7 @@ def _initial_model(variant: str, init_weights: str | None, **limits: float) -> D
 def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str = "small", *,
                 steps: int = 2000, epochs: float | None = None, batch: int = 16,
                 lr: float = 1e-4, lr_schedule: str = "cosine",
-                init_weights: str | None = None, augment: bool = True,
+                input_size: tuple[int, int] | None = None, init_weights: str | None = None, augment: bool = True,
                 progress: bool = True, seed: int = 0, val_fraction: float = 0.1,
                 min_depth: float = 0.1, max_depth: float = 100.0,
                 device: torch.device | str = "cpu") -> tuple[DepthNet, dict[str, Any]]:
@@ -127,6 +130,7 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
             given, replaces it: ``steps = ceil(epochs * n_train / batch)``.
         batch: frames per step. lr: Adam learning rate.
         lr_schedule: "cosine" (anneal to 0 over the run) or "constant".
+        input_size: (H, W) network input, multiples of 32; default the variant's.
         init_weights: zenav checkpoint or monodepth2 folder to fine-tune from
             (transfer learning, as the paper); None trains from scratch.
         augment: flip + colour jitter. progress: show a rich progress bar.
@@ -154,7 +158,7 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = _initial_model(variant, init_weights, min_depth=min_depth, max_depth=max_depth)
+        model = _initial_model(variant, init_weights, input_size, min_depth=min_depth, max_depth=max_depth)
     model.scale = 1.0  # the network learns metric depth; the scale fit corrects the rest
     model.to(device).train()
     gen = torch.Generator().manual_seed(seed)
@@ -197,7 +201,7 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
                             device=device)
     window = max(1, steps // 10)
     report: dict[str, Any] = {
-        "variant": variant, "init_weights": init_weights, "seed": seed, "steps": steps,
+        "variant": model.variant, "init_weights": init_weights, "seed": seed, "steps": steps,
         "batch": batch, "lr": lr, "lr_schedule": lr_schedule, "augment": augment,
         "n_train": int(len(train_idx)), "n_val": int(len(val_idx)),
         "frame_size": [int(h), int(w)], "input_size": [model.height, model.width],
