@@ -167,7 +167,7 @@ def predict_depth(model: DepthNet, rgb: np.ndarray, *, metric: bool = True,
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"rgb must be uint8 (N, H, W, 3), got {frames.dtype} {frames.shape}")
     _, h, w, _ = frames.shape
-    factor = 1.0 if metric else 1.0 / model.scale
+    factor = model.scale if metric else 1.0
     was_training = model.training
     model.eval()
     out = []
@@ -175,7 +175,8 @@ def predict_depth(model: DepthNet, rgb: np.ndarray, *, metric: bool = True,
         for start in range(0, len(frames), batch_size):
             x = rgb_to_input(frames[start:start + batch_size], model.height, model.width, device)
             disp = resize_disparity(model(x), h, w)[:, 0]
-            out.append((model.metric_depth(disp) * factor).float().cpu().numpy())
+            depth = disp_to_depth(disp, model.min_depth, model.max_depth)[1]
+            out.append((factor * depth).float().cpu().numpy())
     model.train(was_training)
     return np.concatenate(out) if out else np.zeros((0, h, w), np.float32)
 

@@ -251,7 +251,8 @@ def evaluate_depth(model: DepthNet, rgb: np.ndarray, depth: np.ndarray, hfov_deg
         hfov_deg, n_beams, range_min, range_max, band: the pseudo-laser's geometry
             (:class:`depth_service.pseudo_laser.PseudoLaser`).
         true_ranges: (N, n_beams) true laser ranges on the same rays, metres; by default
-            they come from ``depth`` through :func:`protocol.camera.depth_to_ranges`.
+            they come from ``depth`` through :func:`protocol.camera.depth_to_ranges`
+            (non-finite depth = no return = ``range_max``).
         median_scaling: image metrics with monodepth2's per-image median scaling
             (otherwise the model's metric ``scale`` is used as is).
 
@@ -263,8 +264,9 @@ def evaluate_depth(model: DepthNet, rgb: np.ndarray, depth: np.ndarray, hfov_deg
     pred = predict_depth(model, rgb, batch_size=batch_size, device=device)
     # the same rays and clipping as PseudoLaser (it cuts the band out before inverting)
     pred_ranges = depth_to_ranges(pred, n_beams, hfov_deg, range_min, range_max, band)
-    if true_ranges is None:
-        true_ranges = depth_to_ranges(depth, n_beams, hfov_deg, range_min, range_max, band)
+    if true_ranges is None:  # a pixel without a finite depth is a beam without a return
+        no_return = np.where(np.isfinite(depth), depth, np.inf)
+        true_ranges = depth_to_ranges(no_return, n_beams, hfov_deg, range_min, range_max, band)
     true_ranges = np.clip(np.asarray(true_ranges, dtype=np.float32), range_min, range_max)
     if true_ranges.shape != pred_ranges.shape:
         raise ValueError(f"true_ranges must be (N, n_beams) = {pred_ranges.shape}, got "

@@ -157,6 +157,12 @@ def test_fit_scale_and_evaluate_on_a_wall() -> None:
     assert fitted["image"]["abs_rel"] == pytest.approx(0.0, abs=1e-5)
     assert fitted["image"]["a1"] == 1.0
 
+    no_return = true_depth.copy()
+    no_return[:, 48] = np.nan  # the middle row sees nothing: the laser reads range_max
+    missed = evaluate_depth(model, rgb, no_return, HFOV, N_BEAMS, R_MIN, R_MAX)
+    assert missed["laser"]["mae_m"] == pytest.approx(float(np.mean(R_MAX - 1.5 / cos)), rel=1e-4)
+    assert missed["image"]["abs_rel"] == pytest.approx(0.0, abs=1e-5)  # NaN pixels dropped
+
     laser_truth = np.full((3, N_BEAMS), 1.5 / cos, np.float32)
     given = evaluate_depth(model, rgb, true_depth, HFOV, N_BEAMS, true_ranges=laser_truth)
     assert given["laser"]["mae_m"] == pytest.approx(0.0, abs=1e-4)
