@@ -1,0 +1,464 @@
+"""Message codec: round trips of every message, and rejection of malformed payloads
+(random bytes, random msgpack, mutated valid payloads, NaN / Inf, bad shapes, dtypes,
+versions, sizes) with ProtocolError and never another exception."""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from protocol import codec
+from protocol.messages import (
+    MAX_ROWS, MESSAGE_TYPES, NO_POLICY, DepthReply, DepthRequest, EpisodeStats, Message,
+    Metrics, PolicyWeights, ProtocolError, TransitionBatch, decode, decode_depth_reply,
+    decode_depth_request, decode_episode, decode_metrics, decode_transitions,
+    decode_weights,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+FUZZ = settings(max_examples=300, deadline=None,
+                suppress_health_check=[HealthCheck.too_slow])
+
+
+# -- strategies ---------------------------------------------------------------------------
+
+def f32(shape, lo: float = -1e6, hi: float = 1e6):
+    return hnp.arrays(np.float32, shape, elements=st.floats(lo, hi, width=32))
+
+
+@st.composite
+def transition_batches(draw) -> TransitionBatch:
+    n = draw(st.integers(1, 12))
+    obs_dim, act_dim = draw(st.integers(1, 20)), draw(st.integers(1, 4))
+    per_row = draw(st.booleans())
+    return TransitionBatch(
+        actor_id=draw(st.integers(0, 2**40)), seq=draw(st.integers(0, 2**40)),
+        first_step=draw(st.integers(0, 2**40)),
+        policy_version=(draw(hnp.arrays(np.int64, n, elements=st.integers(NO_POLICY, 10**9)))
+                        if per_row else draw(st.integers(NO_POLICY, 10**9))),
+        obs=draw(f32((n, obs_dim))), action=draw(f32((n, act_dim), -1, 1)),
+        reward=draw(f32(n)), next_obs=draw(f32((n, obs_dim))),
+        terminated=draw(hnp.arrays(bool, n)), truncated=draw(hnp.arrays(bool, n)),
+        sent_time_ns=draw(st.integers(0, 2**63 - 1)),
+        pose=draw(st.none() | f32((n, 3))),
+        ranges_m=draw(st.none() | f32((n, draw(st.integers(1, 16))), 0, 100)))
+
+
+json_like = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**63 - 1)
+    | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                                 max_size=4),
+    max_leaves=12)
+
+
+@st.composite
+def policy_weights(draw) -> PolicyWeights:
+    names = draw(st.lists(st.text(min_size=1, max_size=12), max_size=4, unique=True))
+    arrays = {name: draw(f32(hnp.array_shapes(min_dims=1, max_dims=3, max_side=5)))
+              for name in names}
+    return PolicyWeights(version=draw(st.integers(0, 10**9)),
+                         algo=draw(st.sampled_from(["sac", "ddpg"])),
+                         meta=draw(st.dictionaries(st.text(max_size=8), json_like,
+                                                   max_size=5)),
+                         arrays=arrays, updates=draw(st.integers(0, 10**9)))
+
+
+episode_stats = st.builds(
+    EpisodeStats, actor_id=st.integers(0, 1000), episode=st.integers(0, 10**6),
+    episode_return=st.floats(-1e6, 1e6), length=st.integers(0, 10**6),
+    goals_reached=st.integers(0, 100),
+    outcome=st.sampled_from(["collision", "timeout", "done", "aborted"]),
+    policy_version=st.integers(NO_POLICY, 10**6), env_steps=st.integers(0, 10**9),
+    wall_time_s=st.floats(0, 1e5))
+
+metrics = st.builds(
+    Metrics, component=st.from_regex(r"[a-z][a-z0-9_-]{0,15}", fullmatch=True),
+    values=st.dictionaries(
+        st.text(min_size=1, max_size=16),
+        st.booleans() | st.integers(-2**63, 2**63 - 1) | st.text(max_size=20)
+        | st.floats(allow_nan=False, allow_infinity=False), max_size=8))
+
+depth_requests = st.builds(
+    DepthRequest, actor_id=st.integers(0, 1000), frame_id=st.integers(0, 10**9),
+    rgb=hnp.arrays(np.uint8, st.tuples(st.integers(1, 12), st.integers(1, 12),
+                                       st.just(3))))
+
+
+@st.composite
+def depth_replies(draw) -> DepthReply:
+    if draw(st.booleans()):
+        return DepthReply.failure(draw(st.integers(0, 99)), draw(st.integers(0, 99)),
+                                  draw(st.text(min_size=1, max_size=40)))
+    return DepthReply(actor_id=draw(st.integers(0, 99)), frame_id=draw(st.integers(0, 99)),
+                      ranges=draw(f32(st.integers(1, 20), 0, 100)),
+                      model_ms=draw(st.floats(0, 1e4)),
+                      disparity=draw(st.none() | f32(st.integers(1, 20), 0, 1)))
+
+
+any_message = st.one_of(transition_batches(), policy_weights(), episode_stats, metrics,
+                        depth_requests, depth_replies())
+
+msgpack_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats()
+    | st.text(max_size=12) | st.binary(max_size=24),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.text(max_size=8), inner, max_size=4),
+    max_leaves=16)
+
+
+# -- helpers ------------------------------------------------------------------------------
+
+def assert_same(a: Message, b: Message) -> None:
+    """Field by field equality, arrays compared by dtype, shape and bytes."""
+    assert type(a) is type(b)
+    for name in a._layout()[0]:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+        elif isinstance(x, dict) and x and all(isinstance(v, np.ndarray) for v in x.values()):
+            assert x.keys() == y.keys()
+            for k in x:
+                assert x[k].dtype == y[k].dtype and np.array_equal(x[k], y[k])
+        else:
+            assert x == y, name
+
+
+def decode_or_reject(payload: bytes) -> Message | None:
+    """Decode; a rejection must be a ProtocolError (anything else fails the test). An
+    accepted payload must describe a valid message that round trips."""
+    try:
+        msg = decode(payload)
+    except ProtocolError:
+        return None
+    assert_same(decode(msg.encode()), msg)
+    return msg
+
+
+def batch(n: int = 4, obs_dim: int = 3, act_dim: int = 2, **changes) -> TransitionBatch:
+    rng = np.random.default_rng(n)
+    fields = dict(actor_id=1, seq=7, first_step=100, policy_version=np.arange(n),
+                  obs=rng.standard_normal((n, obs_dim)), action=rng.uniform(-1, 1, (n, act_dim)),
+                  reward=rng.standard_normal(n), next_obs=rng.standard_normal((n, obs_dim)),
+                  terminated=np.zeros(n, bool), truncated=np.ones(n, bool))
+    fields.update(changes)
+    return TransitionBatch(**fields)
+
+
+def wire(msg: Message) -> dict:
+    return msgpack.unpackb(msg.encode())
+
+
+def repack(w: dict) -> bytes:
+    return msgpack.packb(w, use_bin_type=True)
+
+
+def rejected(payload: bytes, match: str) -> ProtocolError:
+    with pytest.raises(ProtocolError, match=match) as info:
+        decode(payload)
+    return info.value
+
+
+# -- round trips --------------------------------------------------------------------------
+
+@given(any_message)
+@settings(max_examples=150, deadline=None)
+def test_every_message_round_trips(msg: Message):
+    payload = msg.encode()
+    back = decode(payload)
+    assert_same(back, msg)
+    assert back.encode() == payload  # canonical: encoding is deterministic
+
+
+def test_typed_decoders_return_their_type_and_refuse_others():
+    cases = [(batch(), decode_transitions),
+             (PolicyWeights(3, "sac", {"a": 1}, {"w": np.ones(2, np.float32)}, 9),
+              decode_weights),
+             (EpisodeStats(0, 1, 2.5, 10, 1, "timeout", 3, 99, 1.5), decode_episode),
+             (Metrics("learner", {"updates_per_s": 12.5}), decode_metrics),
+             (DepthRequest(0, 1, np.zeros((4, 5, 3), np.uint8)), decode_depth_request),
+             (DepthReply(0, 1, np.ones(10, np.float32), 3.5), decode_depth_reply)]
+    assert {type(m).TYPE for m, _ in cases} == set(MESSAGE_TYPES)
+    for msg, typed in cases:
+        assert_same(typed(msg.encode()), msg)
+        other = cases[(cases.index((msg, typed)) + 1) % len(cases)][0]
+        with pytest.raises(ProtocolError, match=f"{msg.TYPE}: got a"):
+            typed(other.encode())
+
+
+def test_transition_batch_conveniences():
+    b = batch(5, 14, 2, policy_version=3, pose=np.zeros((5, 3)), ranges_m=np.ones((5, 10)))
+    assert (len(b), b.obs_dim, b.act_dim) == (5, 14, 2)
+    assert b.policy_version.tolist() == [3] * 5 and b.policy_version.dtype == np.int64
+    assert b.obs.dtype == np.float32  # float64 input is cast within its kind
+    back = decode_transitions(b.encode())
+    assert back.ranges_m.shape == (5, 10) and back.pose.shape == (5, 3)
+    assert not back.obs.flags.writeable  # a view of the payload: copy to modify
+    assert decode_transitions(batch(2).encode()).pose is None
+
+
+def test_policy_weights_carry_an_exported_policy_unchanged():
+    class Exported:  # the protocol.policy.ExportedPolicy interface the message relies on
+        version, algo = 12, "sac"
+
+        def to_arrays(self):
+            return ({"mu.weight": np.arange(6, dtype=np.float32).reshape(2, 3)},
+                    {"format": "zenav-policy-1", "hidden": [256, 256], "log_std_min": -20.0})
+
+    msg = decode_weights(PolicyWeights.from_exported(Exported(), updates=2400).encode())
+    assert (msg.version, msg.algo, msg.updates) == (12, "sac", 2400)
+    assert msg.meta == Exported().to_arrays()[1]
+    assert np.array_equal(msg.arrays["mu.weight"], Exported().to_arrays()[0]["mu.weight"])
+
+
+def test_depth_reply_failure_carries_no_ranges():
+    back = decode_depth_reply(DepthReply.failure(2, 5, "model not loaded").encode())
+    assert back.error == "model not loaded" and back.ranges.shape == (0,)
+    with pytest.raises(ProtocolError, match="depth_reply.ranges: empty"):
+        DepthReply(2, 5, np.zeros(0, np.float32))
+
+
+# -- fuzzing: never anything but ProtocolError --------------------------------------------
+
+@given(st.binary(max_size=300))
+@FUZZ
+def test_random_bytes_are_rejected_cleanly(data: bytes):
+    decode_or_reject(data)
+
+
+@given(msgpack_values)
+@FUZZ
+def test_random_msgpack_is_rejected_cleanly(value):
+    assert decode_or_reject(msgpack.packb(value, use_bin_type=True)) is None
+
+
+@given(st.sampled_from(sorted(MESSAGE_TYPES)),
+       st.dictionaries(st.text(max_size=12), msgpack_values, max_size=8))
+@FUZZ
+def test_random_fields_under_a_valid_header_are_rejected_cleanly(typ, fields):
+    decode_or_reject(repack({"v": codec.PROTOCOL_VERSION, "type": typ, **fields}))
+
+
+@given(any_message, st.data())
+@FUZZ
+def test_mutated_valid_payloads_are_rejected_cleanly(msg, data):
+    """Replace, drop or add one field (at the top or inside an array map)."""
+    w = wire(msg)
+    target = w
+    arrays = [k for k, v in w.items() if isinstance(v, dict) and "data" in v]
+    if arrays and data.draw(st.booleans()):
+        target = w[data.draw(st.sampled_from(arrays))]
+    key = data.draw(st.sampled_from(sorted(target)) | st.text(max_size=6))
+    action = data.draw(st.sampled_from(["replace", "drop"]))
+    if action == "drop":
+        target.pop(key, None)
+    else:
+        target[key] = data.draw(msgpack_values)
+    decode_or_reject(repack(w))
+
+
+@given(any_message, st.data())
+@FUZZ
+def test_flipped_and_truncated_payloads_are_rejected_cleanly(msg, data):
+    payload = bytearray(msg.encode())
+    for _ in range(data.draw(st.integers(1, 4))):
+        i = data.draw(st.integers(0, len(payload) - 1))
+        payload[i] ^= data.draw(st.integers(1, 255))
+    decode_or_reject(bytes(payload))
+    cut = data.draw(st.integers(0, len(payload) - 1))
+    assert decode_or_reject(msg.encode()[:cut]) is None
+
+
+# -- targeted rejections: the error names type and field ----------------------------------
+
+def test_version_and_type_are_checked_first():
+    w = wire(batch())
+    rejected(repack({**w, "v": 2}), r"transitions\.v: protocol version 2, this decoder "
+                                     r"speaks 1")
+    rejected(repack({**w, "v": "1"}), r"transitions\.v")
+    rejected(repack({k: v for k, v in w.items() if k != "v"}), r"transitions\.v")
+    rejected(repack({**w, "type": "transition"}), r"payload\.type: 'transition' is not one of")
+    rejected(repack({**w, "type": [1]}), r"payload\.type")
+    rejected(msgpack.packb([1, 2]), "expected a msgpack map, got list")
+    rejected(b"", "not a valid msgpack message")
+    rejected(batch().encode() + b"\x00", "not a valid msgpack message")
+
+
+def test_missing_and_unknown_fields():
+    w = wire(batch())
+    rejected(repack({k: v for k, v in w.items() if k != "reward"}),
+             r"transitions: missing field\(s\) \['reward'\]")
+    rejected(repack({**w, "rewards": w["reward"]}),
+             r"transitions: unknown field\(s\) \['rewards'\]")
+
+
+@pytest.mark.parametrize("field", ["obs", "action", "reward", "next_obs"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_floats_are_rejected(field, bad):
+    w = wire(batch())
+    a = np.frombuffer(w[field]["data"], np.float32).copy()
+    a[-1] = bad
+    w[field]["data"] = a.tobytes()
+    rejected(repack(w), rf"transitions\.{field}: contains NaN or Inf")
+    with pytest.raises(ProtocolError, match=rf"transitions\.{field}: contains NaN"):
+        batch(**{field: a.reshape(np.shape(getattr(batch(), field)))})
+
+
+def test_inconsistent_shapes_are_rejected():
+    rejected(repack({**wire(batch()), "reward": codec.encode_array(np.zeros(3, np.float32))}),
+             r"transitions\.reward: expected shape \(N=4\), got \(3,\)")
+    rejected(repack({**wire(batch()), "next_obs": codec.encode_array(
+        np.zeros((4, 5), np.float32))}), r"transitions\.next_obs: expected shape \(N=4, "
+                                         r"obs_dim=3\), got \(4, 5\)")
+    rejected(repack({**wire(batch()), "pose": codec.encode_array(
+        np.zeros((4, 2), np.float32))}), r"transitions\.pose: expected shape \(N=4, 3\)")
+    rejected(repack({**wire(batch()), "obs": codec.encode_array(np.zeros(4, np.float32))}),
+             r"transitions\.obs: expected 2 dimension\(s\)")
+    with pytest.raises(ProtocolError, match=r"transitions\.terminated: expected shape"):
+        batch(terminated=np.zeros(5, bool))
+    with pytest.raises(ProtocolError, match=r"transitions\.obs: N = 0 is outside"):
+        batch(0)
+
+
+def test_bad_dtypes_are_rejected():
+    w = wire(batch())
+    rejected(repack({**w, "obs": codec.encode_array(np.zeros((4, 3), np.float64))}),
+             r"transitions\.obs: dtype must be '<f4', got '<f8'")
+    big_endian = {**w["obs"], "dtype": ">f4"}
+    rejected(repack({**w, "obs": big_endian}), r"transitions\.obs: dtype must be '<f4'")
+    weights = wire(PolicyWeights(1, "sac", {}, {"w": np.ones(2, np.float32)}, 0))
+    weights["arrays"]["w"]["dtype"] = "O"
+    rejected(repack(weights), r"weights\.arrays\['w'\]: dtype 'O' is not one of")
+    weights["arrays"]["w"]["dtype"] = "<c8"
+    rejected(repack(weights), r"weights\.arrays\['w'\]: dtype '<c8'")
+    with pytest.raises(ProtocolError, match=r"transitions\.terminated: dtype <f4 cannot"):
+        batch(terminated=np.zeros(4, np.float32))
+    with pytest.raises(ProtocolError, match=r"weights\.arrays\['s'\]: dtype <U1"):
+        PolicyWeights(1, "sac", {}, {"s": np.array(["a"])}, 0)
+
+
+def test_array_maps_are_checked_exactly():
+    w = wire(batch())
+    for bad, match in [({**w["reward"], "data": w["reward"]["data"][:-1]},
+                        r"transitions\.reward: 15 data bytes do not match shape \[4\]"),
+                       ({**w["reward"], "shape": [-4]}, "non-negative ints"),
+                       ({**w["reward"], "shape": [4.0]}, "non-negative ints"),
+                       ({**w["reward"], "shape": "4"}, "shape must be a list"),
+                       ({**w["reward"], "data": "text"}, "data must be msgpack bin"),
+                       ({**w["reward"], "extra": 1}, "expected an array map with keys"),
+                       ([1, 2, 3], "expected an array map")]:
+        rejected(repack({**w, "reward": bad}), match)
+    terminated = {**w["terminated"], "data": b"\x00\x02\x00\x01"}
+    rejected(repack({**w, "terminated": terminated}),
+             r"transitions\.terminated: bool bytes must be 0 or 1")
+
+
+def test_scalar_fields_are_typed_and_ranged():
+    w = wire(batch())
+    rejected(repack({**w, "seq": -1}), r"transitions\.seq: -1 is outside")
+    rejected(repack({**w, "seq": 1.0}), r"transitions\.seq: expected an int, got float")
+    rejected(repack({**w, "actor_id": True}), r"transitions\.actor_id: expected an int")
+    rejected(repack({**w, "policy_version": codec.encode_array(np.full(4, -2))}),
+             r"transitions\.policy_version: must be >= -1")
+    ep = wire(EpisodeStats(0, 1, 2.5, 10, 1, "timeout", 3, 99, 1.5))
+    rejected(repack({**ep, "outcome": "crashed"}), r"episode\.outcome: 'crashed' is not one")
+    rejected(repack({**ep, "episode_return": math.nan}), r"episode\.episode_return")
+    m = wire(Metrics("learner", {"x": 1}))
+    rejected(repack({**m, "values": {"x": math.inf}}), r"metrics\.values\['x'\]")
+    rejected(repack({**m, "values": {"x": [1]}}), r"metrics\.values\['x'\]")
+    rejected(repack({**m, "component": "a/b"}), r"metrics\.component: 'a/b' must match")
+    rq = wire(DepthRequest(0, 1, np.zeros((2, 2, 3), np.uint8)))
+    rejected(repack({**rq, "rgb": codec.encode_array(np.zeros((2, 2, 4), np.uint8))}),
+             r"depth_request\.rgb: expected shape \(H=2, W=2, 3\)")
+    rejected(repack({**rq, "rgb": codec.encode_array(np.zeros((2, 5000, 3), np.uint8))}),
+             r"depth_request\.rgb: W = 5000 is outside \[1, 4096\]")
+    rp = wire(DepthReply(0, 1, np.ones(3, np.float32)))
+    rejected(repack({**rp, "ranges": codec.encode_array(-np.ones(3, np.float32))}),
+             r"depth_reply\.ranges: must be >= 0")
+
+
+def test_meta_must_be_json_like_and_shallow():
+    deep: dict = {}
+    node = deep
+    for _ in range(codec.MAX_DEPTH + 2):
+        node["x"] = {}
+        node = node["x"]
+    w = wire(PolicyWeights(1, "sac", {}, {}, 0))
+    rejected(repack({**w, "meta": deep}), r"weights\.meta.*nested deeper than 16")
+    rejected(repack({**w, "meta": {"blob": b"\x00"}}), r"weights\.meta\.blob: bytes is not")
+    rejected(repack({**w, "meta": [1]}), r"weights\.meta: expected a map")
+    rejected(repack({**w, "meta": {"x": math.nan}}), r"weights\.meta\.x")
+
+
+def test_size_limits_come_before_parsing():
+    payload = batch(64, 14, 2).encode()
+    with pytest.raises(ProtocolError, match=rf"payload: {len(payload)} bytes exceeds the "
+                                            rf"limit of 1000"):
+        decode(payload, max_bytes=1000)
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        decode_transitions(payload, max_bytes=1000)
+    # msgpack's own limits: a string longer than MAX_STR_LEN, a too long array
+    rejected(msgpack.packb({"v": 1, "type": "x" * (codec.MAX_STR_LEN + 1)}),
+             "not a valid msgpack message")
+    rejected(msgpack.packb({"v": 1, "type": "metrics",
+                            "values": list(range(codec.MAX_ARRAY_LEN + 1))}),
+             "not a valid msgpack message")
+    rejected(msgpack.packb({"v": 1, "type": "metrics", "values": {
+        str(i): i for i in range(codec.MAX_MAP_LEN + 1)}}), "not a valid msgpack message")
+    rejected(msgpack.packb({"v": 1, "type": "metrics", "x": msgpack.ExtType(1, b"abc")}),
+             "not a valid msgpack message")
+
+
+def test_oversized_arrays_are_rejected():
+    w = wire(batch())
+    rows = MAX_ROWS + 1
+    huge = {"dtype": "<f4", "shape": [rows], "data": bytes(4 * rows)}
+    rejected(repack({**w, "reward": huge}), r"transitions\.reward: expected shape \(N=4\)")
+    rejected(repack({**w, "reward": {**huge, "shape": [2**62, 2**62]}}),
+             "expected 1 dimension")
+    weights = wire(PolicyWeights(1, "sac", {}, {"w": np.ones(1, np.float32)}, 0))
+    weights["arrays"]["w"] = {"dtype": "<f4", "shape": [2**31, 2**31, 0], "data": b""}
+    rejected(repack(weights), r"weights\.arrays\['w'\]: shape .* is too large")
+    weights["arrays"]["w"] = {"dtype": "<f4", "shape": [1] * 40, "data": bytes(4)}
+    rejected(repack(weights), "shape must be a list of <= 32 ints")
+    with pytest.raises(ProtocolError, match=r"transitions\.obs: obs_dim = 5000 is outside"):
+        batch(2, 5000)
+
+
+def test_error_messages_stay_short_on_hostile_input():
+    err = rejected(repack({**wire(batch()), "type": "z" * 60_000}), "payload.type")
+    assert len(str(err)) < 300
+
+
+# -- the spec and the hot path ------------------------------------------------------------
+
+def test_messages_md_hex_example_decodes_as_described():
+    text = (ROOT / "protocol" / "MESSAGES.md").read_text()
+    block = re.search(r"```hex\n(.*?)```", text, re.S).group(1)
+    msg = decode(bytes.fromhex("".join(block.split())))
+    assert isinstance(msg, Metrics)
+    assert (msg.component, msg.values, msg.time_ns) == ("actor-3", {"episodes": 2},
+                                                         1_700_000_000_000_000_000)
+    for typ in MESSAGE_TYPES:
+        assert f"`{typ}`" in text, f"MESSAGES.md does not describe {typ}"
+
+
+def test_decoding_a_batch_of_64_is_cheap():
+    """The learner must ingest >= 100,000 transitions/s; decode + validate alone runs at
+    about 2 M/s here, so this guard (200,000/s) has a 10x margin for a loaded CI."""
+    payload = batch(64, 14, 2).encode()
+    decode_transitions(payload)
+    n, t0 = 500, time.process_time()
+    for _ in range(n):
+        decode_transitions(payload)
+    rate = n * 64 / max(time.process_time() - t0, 1e-9)
+    assert rate > 200_000, f"decode+validate only {rate:,.0f} transitions/s"
