@@ -1,0 +1,279 @@
+"""The Gymnasium environment ``zenav/Nav-v0``: mapless navigation of a Burger to goals.
+
+Observation, ``Box(n + 4,)`` float32 (n = ``env.n_beams``, 10 by default, so 14 floats):
+
+====================  ==========================================================  =======
+index                 value                                                        range
+====================  ==========================================================  =======
+0 .. n-1              ranges / ``range_max_m``, beams right (-fov/2) to left        [0, 1]
+n                     goal distance / ``goal_distance_max_m`` (saturates at 1)      [0, 1]
+n+1                   goal angle / pi, relative to the heading, CCW positive       [-1, 1]
+n+2, n+3              previous action (v, w) in action units                       [-1, 1]
+====================  ==========================================================  =======
+
+The ranges come from the laser (``obs="laser"``) or, with ``obs="camera"``, from a
+:class:`~actors.sensors.DepthBackend` fed with the camera frame; camera beams span the
+camera's horizontal FOV (``protocol.camera.beam_angles``). After a reset the previous
+action is the one that means "standing still" (v = 0 clipped to [v_min, v_max], w = 0).
+
+Action, ``Box([-1, -1], [1, 1])``: linear speed ``v = v_min + (a0 + 1) / 2 (v_max - v_min)``
+m/s and angular speed ``w = a1 w_max`` rad/s (CCW positive), held for ``control_dt_s``.
+
+Reward (Tran & Ly): ``r_arrive`` when the goal distance ``d_{t+1} <= goal_tolerance_m``;
+``r_collision`` when the bumper fires; otherwise ``c_r (d_t - d_{t+1})``.
+
+Episodes. Training worlds (a ``[goal_region]``): on arrival a new random goal is drawn and
+the episode goes on; a collision terminates; ``max_episode_steps`` truncates; reset puts
+the robot at its start (plus uniform ``start_jitter_m``). Evaluation worlds (a
+``[route]``): destinations in order; the run terminates after the last one or on a
+collision and is truncated at the time limit (``route.time_limit_s`` if the scenario sets
+it, else ``max_episode_steps``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from actors.scenario import Scenario, load_scenario
+from actors.sensors import DepthBackend, OracleDepth
+from actors.sim import NavWorld
+from protocol.config import ConfigError, RunConfig
+from protocol.config import _apply as apply_table
+
+EVENTS = ("none", "arrived", "collision", "timeout")
+# Goal distance that maps to observation 1.0; farther goals saturate. A fixed scale (not
+# the arena's size) keeps observations comparable between training and evaluation worlds.
+GOAL_DISTANCE_SCALE_M = 10.0
+_GOAL_TRIES = 64  # candidates drawn per batch when sampling a goal or a start position
+
+
+def env_config(config: RunConfig | None, overrides: dict[str, Any]) -> RunConfig:
+    """A copy of ``config`` (defaults when None) with ``[env]`` keys replaced by
+    ``overrides``, checked exactly like a config file's ``[env]`` table (unknown key,
+    wrong type or out-of-range value -> ConfigError naming the key)."""
+    cfg = copy.deepcopy(config) if config is not None else RunConfig()
+    # protocol.config's table loader: per-key type / range checks, then the cross checks.
+    apply_table(cfg, {"env": overrides}, "NavEnv(**env_overrides)")
+    return cfg
+
+
+class NavEnv(gym.Env):
+    """Mapless navigation of a TurtleBot3-Burger-like robot in a PyBullet world.
+
+    Args:
+        world: built-in world (``env1``, ``env2``, ``eval1``, ``eval2``) or scenario path.
+        obs: ``"laser"`` or ``"camera"`` (overrides ``config.env.obs``).
+        config: the run configuration; its ``[env]`` section is used (defaults if None).
+        depth_backend: the camera-mode range source; when None, ``env.depth_backend``
+            decides (``"oracle"`` builds :class:`OracleDepth`; ``"service"`` needs the
+            actor process to pass its depth-service client here).
+        render_mode: ``"rgb_array"`` makes :meth:`render` return the camera frame.
+        gui: show PyBullet's GUI (needs a display).
+        **env_overrides: ``[env]`` keys, e.g. ``max_episode_steps=200``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, world: str = "env2", obs: str = "laser", config: RunConfig | None = None,
+                 depth_backend: DepthBackend | None = None, render_mode: str | None = None,
+                 gui: bool = False, **env_overrides: Any):
+        self.config = env_config(config, {**env_overrides, "world": str(world), "obs": obs})
+        cfg = self.cfg = self.config.env
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode {render_mode!r} is not one of "
+                             f"{self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self.scenario: Scenario = load_scenario(world)
+        self.depth_backend = self._make_backend(depth_backend)
+        self.world = NavWorld(self.scenario, cfg, gui=gui)
+
+        n = cfg.n_beams
+        low = np.concatenate([np.zeros(n + 1), [-1.0, -1.0, -1.0]]).astype(np.float32)
+        self.observation_space = spaces.Box(low, np.ones(n + 4, dtype=np.float32),
+                                            dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+        route = self.scenario.route
+        if route is not None and route.time_limit_s is not None:
+            self.max_steps = max(1, math.ceil(route.time_limit_s / cfg.control_dt_s))
+        else:
+            self.max_steps = cfg.max_episode_steps
+        # Affine action map a -> (v, w), and the action meaning "stopped".
+        self._v_mid, self._v_half = (cfg.v_max + cfg.v_min) / 2, (cfg.v_max - cfg.v_min) / 2
+        v_stop = min(max(0.0, cfg.v_min), cfg.v_max)
+        self._stop_action = ((v_stop - self._v_mid) / self._v_half if self._v_half > 0 else 0.0,
+                             0.0)
+        self._inv_range = np.float32(1.0 / cfg.range_max_m)
+        self._camera = cfg.obs == "camera"
+        self._obs = np.zeros(n + 4, dtype=np.float32)
+        self._last_rgb: np.ndarray | None = None
+        self._goal = (0.0, 0.0)
+        self._steps = 0
+
+    def _make_backend(self, backend: DepthBackend | None) -> DepthBackend | None:
+        cfg = self.cfg
+        if cfg.obs != "camera":
+            return backend
+        if backend is not None:
+            if not isinstance(backend, DepthBackend):
+                raise TypeError(f"depth_backend {backend!r} has no ranges(rgb, depth_gt) method")
+            return backend
+        if cfg.depth_backend == "service":
+            raise ConfigError("env.depth_backend='service': the depth service client is "
+                              "provided by the actor process; pass it as NavEnv(depth_backend=...) "
+                              "or use env.depth_backend='oracle'")
+        return OracleDepth(cfg.n_beams, cfg.camera_hfov_deg, cfg.range_min_m, cfg.range_max_m,
+                           band=self.config.depth.row_band)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Put the robot at its start (plus jitter) and pick the first goal.
+        ``options={"goal": (x, y)}`` fixes the first goal of a training world."""
+        super().reset(seed=seed)
+        s = self.scenario.start
+        x, y = self._sample_start(s.x, s.y)
+        self.world.reset(x, y, s.yaw)
+        self._steps = 0
+        self._goals_reached = 0
+        self._travelled = 0.0
+        self._pose = (x, y, s.yaw)
+        if options and options.get("goal") is not None:
+            gx, gy = options["goal"]
+            self._goal = (float(gx), float(gy))
+        else:
+            self._goal = self._next_goal()
+        self._prev_action = self._stop_action
+        self._dist = math.hypot(self._goal[0] - x, self._goal[1] - y)
+        ranges = self._ranges()
+        return self._observe(ranges), self._info("none", ranges)
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,), got {a.shape}: {action!r}")
+        a0, a1 = float(a[0]), float(a[1])
+        if not (math.isfinite(a0) and math.isfinite(a1)):
+            raise ValueError(f"action {action!r} is not finite")
+        a0, a1 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
+        cfg = self.cfg
+        collided = self.world.step(self._v_mid + self._v_half * a0, cfg.w_max * a1)
+        x, y, yaw = self.world.pose()
+        self._travelled += math.hypot(x - self._pose[0], y - self._pose[1])
+        self._pose = (x, y, yaw)
+        self._steps += 1
+        self._prev_action = (a0, a1)
+
+        d0, d1 = self._dist, math.hypot(self._goal[0] - x, self._goal[1] - y)
+        terminated = False
+        if d1 <= cfg.goal_tolerance_m:
+            reward, event = cfg.r_arrive, "arrived"
+            self._goals_reached += 1
+            if self.scenario.is_evaluation and self._goals_reached >= len(
+                    self.scenario.route.destinations):
+                terminated = True
+            else:
+                self._goal = self._next_goal()
+                d1 = math.hypot(self._goal[0] - x, self._goal[1] - y)
+        elif collided:
+            reward, event, terminated = cfg.r_collision, "collision", True
+        else:
+            reward, event = cfg.c_r * (d0 - d1), "none"
+        self._dist = d1
+        truncated = not terminated and self._steps >= self.max_steps
+        if truncated and event == "none":
+            event = "timeout"
+        ranges = self._ranges()
+        return self._observe(ranges), float(reward), terminated, truncated, self._info(event, ranges)
+
+    def render(self):
+        """The robot's camera frame (H, W, 3) uint8 in ``rgb_array`` mode."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._camera and self._last_rgb is not None:
+            return self._last_rgb
+        return self.world.camera_frame()[0]
+
+    def close(self) -> None:
+        self.world.close()
+
+    # ------------------------------------------------------------------ helpers
+    def _ranges(self) -> np.ndarray:
+        if not self._camera:
+            return self.world.scan(self.np_random)
+        rgb, depth = self.world.camera_frame()
+        self._last_rgb = rgb
+        r = np.asarray(self.depth_backend.ranges(rgb, depth), dtype=np.float32)
+        if r.shape != (self.cfg.n_beams,) or not np.isfinite(r).all():
+            raise ValueError(f"depth backend {type(self.depth_backend).__name__} returned "
+                             f"{r!r}; expected {self.cfg.n_beams} finite ranges")
+        return np.clip(r, self.cfg.range_min_m, self.cfg.range_max_m)
+
+    def _observe(self, ranges: np.ndarray) -> np.ndarray:
+        n, o = self.cfg.n_beams, self._obs
+        x, y, yaw = self._pose
+        np.multiply(ranges, self._inv_range, out=o[:n])
+        o[n] = min(self._dist / GOAL_DISTANCE_SCALE_M, 1.0)
+        bearing = math.atan2(self._goal[1] - y, self._goal[0] - x) - yaw
+        o[n + 1] = math.remainder(bearing, math.tau) / math.pi
+        o[n + 2], o[n + 3] = self._prev_action
+        return o.copy()
+
+    def _info(self, event: str, ranges: np.ndarray) -> dict[str, Any]:
+        x, y, yaw = self._pose
+        info = {"event": event, "goal_distance": self._dist, "position": (x, y), "yaw": yaw,
+                "travelled_m": self._travelled,
+                "sim_time_s": self._steps * self.cfg.control_dt_s,
+                "goals_reached": self._goals_reached, "goal": self._goal, "ranges_m": ranges}
+        if self._camera:
+            info["rgb"] = self._last_rgb
+        return info
+
+    def _next_goal(self) -> tuple[float, float]:
+        scn = self.scenario
+        if scn.route is not None:
+            i = min(self._goals_reached, len(scn.route.destinations) - 1)
+            return scn.route.destinations[i]
+        g = scn.goal_region
+        x, y, _ = self._pose
+        for _ in range(100):
+            cand = np.stack([self.np_random.uniform(*g.x, _GOAL_TRIES),
+                             self.np_random.uniform(*g.y, _GOAL_TRIES)], axis=1)
+            ok = ((scn.clearance(cand) >= g.clearance)
+                  & (np.hypot(cand[:, 0] - x, cand[:, 1] - y) >= g.min_distance))
+            if ok.any():
+                gx, gy = cand[int(np.argmax(ok))]
+                return float(gx), float(gy)
+        raise RuntimeError(f"{scn.source}: found no goal in the goal region with "
+                           f"{g.clearance} m clearance and {g.min_distance} m from the robot")
+
+    def _sample_start(self, x: float, y: float) -> tuple[float, float]:
+        j = self.cfg.start_jitter_m
+        if j <= 0.0:
+            return x, y
+        from actors.scenario import START_CLEARANCE_M
+
+        cand = np.array([x, y]) + self.np_random.uniform(-j, j, (_GOAL_TRIES, 2))
+        ok = self.scenario.clearance(cand) >= START_CLEARANCE_M + 0.05
+        if not ok.any():
+            return x, y
+        sx, sy = cand[int(np.argmax(ok))]
+        return float(sx), float(sy)
+
+    # ------------------------------------------------------------------ test / eval helpers
+    def teleport(self, x: float, y: float, yaw: float) -> None:
+        """Move the robot to (x, y, yaw) at rest mid-episode; the goal distance is
+        re-measured so that the move itself earns no progress reward."""
+        self.world.teleport(x, y, yaw)
+        self._pose = (x, y, yaw)
+        self._dist = math.hypot(self._goal[0] - x, self._goal[1] - y)
+
+    @property
+    def goal(self) -> tuple[float, float]:
+        """The current goal (x, y), m."""
+        return self._goal

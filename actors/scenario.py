@@ -1,0 +1,470 @@
+"""Scenario files: the static description of a navigation world.
+
+A scenario is a TOML file (format: ``actors/worlds/README.md``) with an arena, interior
+walls, box and cylinder obstacles, the robot's start pose and either a goal-sampling
+region (a training world) or an ordered route of destinations (an evaluation world).
+:func:`load_scenario` reads a built-in name (``env1``, ``env2``, ``eval1``, ``eval2``) or a
+path, checks every field and fails with a :class:`ScenarioError` that names the file and
+the field. All lengths are metres, angles in the file are degrees, the world frame is
+x east, y north, z up, with the arena centred on the origin.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from actors.textures import TEXTURE_NAMES
+
+WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
+BUILTIN_WORLDS = ("env1", "env2", "eval1", "eval2")
+
+# Smallest distance from a destination / goal / start to any obstacle surface. The Burger
+# reaches 0.135 m from its origin to its farthest body corner, so 0.35 m leaves room to
+# arrive from any direction and turn.
+DESTINATION_CLEARANCE_M = 0.35
+START_CLEARANCE_M = 0.15
+# Clearance of the corridor checked between consecutive destinations: gaps at least
+# 0.5 m wide, enough for a 0.178 m wide robot to drive through.
+PATH_CLEARANCE_M = 0.25
+# Resolution of the occupancy grid used for reachability checks.
+GRID_RESOLUTION_M = 0.05
+
+Color = tuple[float, float, float, float]
+
+
+class ScenarioError(ValueError):
+    """A scenario file is broken; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class Box:
+    """An upright box obstacle. ``size`` is (x, y, z) before rotation by ``yaw`` (rad)."""
+
+    center: tuple[float, float]
+    size: tuple[float, float, float]
+    yaw: float
+    color: Color
+    texture: str | None
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """An upright cylinder obstacle standing on the floor."""
+
+    center: tuple[float, float]
+    radius: float
+    height: float
+    color: Color
+    texture: str | None
+
+
+@dataclass(frozen=True)
+class Pose2D:
+    x: float
+    y: float
+    yaw: float  # rad, counter-clockwise from +x
+
+
+@dataclass(frozen=True)
+class GoalRegion:
+    """Training goals: uniform in the rectangle, at least ``clearance`` from obstacles and
+    at least ``min_distance`` from the robot."""
+
+    x: tuple[float, float]
+    y: tuple[float, float]
+    clearance: float
+    min_distance: float
+
+
+@dataclass(frozen=True)
+class Route:
+    """Evaluation destinations, visited in order. ``time_limit_s`` (optional) replaces
+    ``env.max_episode_steps`` for a whole run, which takes longer than a training episode."""
+
+    destinations: tuple[tuple[float, float], ...]
+    time_limit_s: float | None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A parsed, validated world. ``boxes`` holds the perimeter walls, the interior walls
+    and the box obstacles (in that order; see ``n_perimeter`` / ``n_walls``)."""
+
+    name: str
+    description: str
+    source: str
+    arena_size: tuple[float, float]
+    floor_color: Color
+    floor_texture: str | None
+    boxes: tuple[Box, ...]
+    n_perimeter: int
+    n_walls: int
+    cylinders: tuple[Cylinder, ...]
+    start: Pose2D
+    goal_region: GoalRegion | None
+    route: Route | None
+
+    @property
+    def is_evaluation(self) -> bool:
+        return self.route is not None
+
+    @property
+    def half_extent(self) -> tuple[float, float]:
+        return self.arena_size[0] / 2.0, self.arena_size[1] / 2.0
+
+    @property
+    def route_length_m(self) -> float:
+        """Sum of straight-line distances start -> d1 -> ... -> dn (0 for training worlds)."""
+        if self.route is None:
+            return 0.0
+        pts = np.array([(self.start.x, self.start.y), *self.route.destinations])
+        return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+    def clearance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (m) from each point (N, 2) to the nearest obstacle or wall surface in
+        the floor plane; negative inside an obstacle. Returns shape (N,)."""
+        return clearance(self, points)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+def clearance(scn: Scenario, points: np.ndarray) -> np.ndarray:
+    """See :meth:`Scenario.clearance`."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    best = np.full(len(pts), np.inf)
+    if scn.boxes:
+        c = np.array([b.center for b in scn.boxes])  # (K, 2)
+        h = np.array([b.size[:2] for b in scn.boxes]) / 2.0
+        yaw = np.array([b.yaw for b in scn.boxes])
+        d = pts[:, None, :] - c[None]  # (N, K, 2) in world axes
+        cos, sin = np.cos(yaw), np.sin(yaw)
+        local = np.stack([cos * d[..., 0] + sin * d[..., 1],
+                          -sin * d[..., 0] + cos * d[..., 1]], axis=-1)
+        q = np.abs(local) - h
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+        inside = np.minimum(q.max(axis=-1), 0.0)
+        best = np.minimum(best, (outside + inside).min(axis=1))
+    if scn.cylinders:
+        c = np.array([cy.center for cy in scn.cylinders])
+        r = np.array([cy.radius for cy in scn.cylinders])
+        dist = np.linalg.norm(pts[:, None, :] - c[None], axis=-1) - r
+        best = np.minimum(best, dist.min(axis=1))
+    return best
+
+
+def segment_clearance(scn: Scenario, a: tuple[float, float], b: tuple[float, float],
+                      step_m: float = 0.02) -> float:
+    """Smallest clearance along the straight segment a -> b (m)."""
+    n = max(2, int(math.dist(a, b) / step_m) + 1)
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    return float(clearance(scn, (1 - t) * np.array(a) + t * np.array(b)).min())
+
+
+def free_grid(scn: Scenario, min_clearance: float,
+              res: float = GRID_RESOLUTION_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Occupancy of the arena: ``free[i, j]`` is True where the cell centre
+    (``xs[j]``, ``ys[i]``) has at least ``min_clearance`` to every obstacle."""
+    hx, hy = scn.half_extent
+    xs = np.arange(-hx + res / 2, hx, res)
+    ys = np.arange(-hy + res / 2, hy, res)
+    gx, gy = np.meshgrid(xs, ys)
+    free = clearance(scn, np.stack([gx.ravel(), gy.ravel()], 1)).reshape(gx.shape)
+    return free >= min_clearance, xs, ys
+
+
+def reachable(free: np.ndarray, seed: tuple[int, int]) -> np.ndarray:
+    """Cells of ``free`` 4-connected to ``seed`` (row, col): a flood fill by repeated
+    dilation, vectorised so that it stays fast on large grids."""
+    out = np.zeros_like(free)
+    if not free[seed]:
+        return out
+    out[seed] = True
+    while True:
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        grown[:, 1:] |= out[:, :-1]
+        grown[:, :-1] |= out[:, 1:]
+        grown &= free
+        if np.array_equal(grown, out):
+            return out
+        out = grown
+
+
+def cell_of(xs: np.ndarray, ys: np.ndarray, p: tuple[float, float]) -> tuple[int, int]:
+    """(row, col) of the grid cell nearest to point p."""
+    return int(np.abs(ys - p[1]).argmin()), int(np.abs(xs - p[0]).argmin())
+
+
+# ----------------------------------------------------------------------------- parsing
+
+_MISSING = object()
+
+
+class _Reader:
+    """Typed access to one TOML table; every error names the file and the field path."""
+
+    def __init__(self, source: str, table: Any, where: str):
+        self.source, self.where = source, where
+        if not isinstance(table, dict):
+            self.fail(where, f"expected a table, got {type(table).__name__}")
+        self.table: dict[str, Any] = table
+        self.used: set[str] = set()
+
+    def fail(self, field: str, problem: str) -> None:
+        raise ScenarioError(f"{self.source}: {field}: {problem}")
+
+    def path(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def raw(self, key: str, default: Any = _MISSING) -> Any:
+        self.used.add(key)
+        if key not in self.table:
+            if default is _MISSING:
+                self.fail(self.path(key), "missing required field")
+            return default
+        return self.table[key]
+
+    def number(self, key: str, default: Any = _MISSING, *, positive: bool = False) -> float:
+        v = self.raw(key, default)
+        if v is None:
+            return v
+        return self._number(v, self.path(key), positive)
+
+    def _number(self, v: Any, where: str, positive: bool = False) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            self.fail(where, f"expected a number, got {type(v).__name__} {v!r}")
+        if not math.isfinite(v):
+            self.fail(where, f"must be finite, got {v!r}")
+        if positive and v <= 0:
+            self.fail(where, f"must be positive, got {v!r}")
+        return float(v)
+
+    def numbers(self, key: str, n: int, default: Any = _MISSING, *,
+                positive: bool = False) -> tuple[float, ...]:
+        v = self.raw(key, default)
+        if v is default and default is not _MISSING:
+            return v
+        where = self.path(key)
+        if not isinstance(v, list) or len(v) != n:
+            self.fail(where, f"expected a list of {n} numbers, got {v!r}")
+        return tuple(self._number(x, f"{where}[{i}]", positive) for i, x in enumerate(v))
+
+    def string(self, key: str, default: Any = _MISSING) -> str:
+        v = self.raw(key, default)
+        if v is not None and not isinstance(v, str):
+            self.fail(self.path(key), f"expected a string, got {type(v).__name__} {v!r}")
+        return v
+
+    def color(self, key: str, default: Any = _MISSING) -> Color:
+        v = self.raw(key, default)
+        if v is default and default is not _MISSING:
+            return v
+        where = self.path(key)
+        if not isinstance(v, list) or len(v) not in (3, 4):
+            self.fail(where, f"expected [r, g, b] or [r, g, b, a] in 0..1, got {v!r}")
+        rgba = [self._number(x, f"{where}[{i}]") for i, x in enumerate(v)]
+        if not all(0.0 <= x <= 1.0 for x in rgba):
+            self.fail(where, f"colour components must be in 0..1, got {v!r}")
+        return tuple(rgba + [1.0] * (4 - len(rgba)))  # type: ignore[return-value]
+
+    def texture(self, key: str) -> str | None:
+        name = self.string(key, None)
+        if name is not None and name not in TEXTURE_NAMES:
+            self.fail(self.path(key), f"unknown texture {name!r}; known: {list(TEXTURE_NAMES)}")
+        return name
+
+    def tables(self, key: str) -> list[_Reader]:
+        v = self.raw(key, [])
+        if not isinstance(v, list):
+            self.fail(self.path(key), "expected an array of tables ([[...]])")
+        return [_Reader(self.source, t, f"{self.path(key)}[{i}]") for i, t in enumerate(v)]
+
+    def sub(self, key: str, optional: bool = False) -> _Reader | None:
+        v = self.raw(key, None if optional else _MISSING)
+        return None if v is None else _Reader(self.source, v, self.path(key))
+
+    def done(self) -> None:
+        """Reject keys that were never read (typos, fields of another version)."""
+        extra = sorted(set(self.table) - self.used)
+        if extra:
+            self.fail(self.path(extra[0]), f"unknown field; known fields here: {sorted(self.used)}")
+
+
+def resolve_world(world: str | Path) -> Path:
+    """Path of a built-in world name or an existing scenario file."""
+    if isinstance(world, str) and world in BUILTIN_WORLDS:
+        return WORLDS_DIR / f"{world}.toml"
+    p = Path(world)
+    if p.is_file():
+        return p
+    raise ScenarioError(f"{world}: no such scenario file and not a built-in world "
+                        f"(built-ins: {', '.join(BUILTIN_WORLDS)})")
+
+
+def load_scenario(world: str | Path) -> Scenario:
+    """Read and validate a scenario: a built-in name or a path to a TOML file."""
+    path = resolve_world(world)
+    source = str(path) if not (isinstance(world, str) and world in BUILTIN_WORLDS) \
+        else f"{world} ({path.name})"
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return parse_scenario(data, source, default_name=path.stem)
+
+
+def parse_scenario(data: dict[str, Any], source: str, default_name: str = "world") -> Scenario:
+    """Validate a parsed TOML mapping; ``source`` names it in errors."""
+    top = _Reader(source, data, "")
+    name = top.string("name", default_name)
+    description = top.string("description", "")
+
+    arena = top.sub("arena")
+    size = arena.numbers("size_m", 2, positive=True)
+    wall_h = arena.number("wall_height_m", 0.5, positive=True)
+    wall_t = arena.number("wall_thickness_m", 0.1, positive=True)
+    wall_color = arena.color("wall_color", (0.85, 0.85, 0.82, 1.0))
+    wall_texture = arena.texture("wall_texture")
+    floor_color = arena.color("floor_color", (0.6, 0.6, 0.6, 1.0))
+    floor_texture = arena.texture("floor_texture")
+    arena.done()
+    hx, hy = size[0] / 2, size[1] / 2
+
+    # Perimeter walls stand just outside the interior so that it is exactly size_m.
+    perimeter = [Box((0.0, hy + wall_t / 2), (size[0] + 2 * wall_t, wall_t, wall_h), 0.0,
+                     wall_color, wall_texture),
+                 Box((0.0, -hy - wall_t / 2), (size[0] + 2 * wall_t, wall_t, wall_h), 0.0,
+                     wall_color, wall_texture),
+                 Box((hx + wall_t / 2, 0.0), (wall_t, size[1], wall_h), 0.0,
+                     wall_color, wall_texture),
+                 Box((-hx - wall_t / 2, 0.0), (wall_t, size[1], wall_h), 0.0,
+                     wall_color, wall_texture)]
+
+    def inside(where: str, r: _Reader, pts: list[tuple[float, float]], tol: float = 1e-6) -> None:
+        for px, py in pts:
+            if abs(px) > hx + tol or abs(py) > hy + tol:
+                r.fail(where, f"({px:g}, {py:g}) lies outside the {size[0]:g} x {size[1]:g} m "
+                       "arena (x in [-{0:g}, {0:g}], y in [-{1:g}, {1:g}])".format(hx, hy))
+
+    walls: list[Box] = []
+    for w in top.tables("walls"):
+        a, b = w.numbers("from", 2), w.numbers("to", 2)
+        t = w.number("thickness_m", wall_t, positive=True)
+        length = math.dist(a, b)
+        if length <= 0:
+            w.fail(w.path("to"), "a wall needs two different end points")
+        box = Box(((a[0] + b[0]) / 2, (a[1] + b[1]) / 2), (length, t, w.number("height_m", wall_h,
+                  positive=True)), math.atan2(b[1] - a[1], b[0] - a[0]),
+                  w.color("color", wall_color), w.texture("texture"))
+        w.done()
+        inside(w.where, w, [a, b])
+        walls.append(box)
+
+    boxes: list[Box] = []
+    for r in top.tables("boxes"):
+        box = Box(r.numbers("center", 2), r.numbers("size_m", 3, positive=True),
+                  math.radians(r.number("yaw_deg", 0.0)), r.color("color", (0.55, 0.4, 0.25, 1.0)),
+                  r.texture("texture"))
+        r.done()
+        inside(r.where, r, _box_corners(box))
+        boxes.append(box)
+
+    cylinders: list[Cylinder] = []
+    for r in top.tables("cylinders"):
+        cyl = Cylinder(r.numbers("center", 2), r.number("radius_m", positive=True),
+                       r.number("height_m", positive=True), r.color("color", (0.3, 0.45, 0.7, 1.0)),
+                       r.texture("texture"))
+        r.done()
+        (cx, cy), rad = cyl.center, cyl.radius
+        inside(r.where, r, [(cx - rad, cy - rad), (cx + rad, cy + rad)])
+        cylinders.append(cyl)
+
+    st = top.sub("start")
+    start = Pose2D(st.number("x"), st.number("y"), math.radians(st.number("yaw_deg", 0.0)))
+    st.done()
+
+    gr_r, ro_r = top.sub("goal_region", optional=True), top.sub("route", optional=True)
+    if (gr_r is None) == (ro_r is None):
+        top.fail("goal_region / route", "a world needs exactly one of [goal_region] "
+                 "(training) or [route] (evaluation)")
+    goal_region = route = None
+    if gr_r is not None:
+        goal_region = GoalRegion(gr_r.numbers("x", 2), gr_r.numbers("y", 2),
+                                 gr_r.number("clearance_m", DESTINATION_CLEARANCE_M, positive=True),
+                                 gr_r.number("min_distance_m", 1.0))
+        gr_r.done()
+        for axis in ("x", "y"):
+            lo, hi = getattr(goal_region, axis)
+            if lo >= hi:
+                gr_r.fail(gr_r.path(axis), f"expected [min, max] with min < max, got [{lo}, {hi}]")
+        inside(gr_r.where, gr_r, [(goal_region.x[0], goal_region.y[0]),
+                                  (goal_region.x[1], goal_region.y[1])])
+    if ro_r is not None:
+        raw = ro_r.raw("destinations")
+        if not isinstance(raw, list) or not raw:
+            ro_r.fail(ro_r.path("destinations"), "expected a non-empty list of [x, y] pairs")
+        dests = tuple(_pair(ro_r, v, f"{ro_r.path('destinations')}[{i}]")
+                      for i, v in enumerate(raw))
+        route = Route(dests, ro_r.number("time_limit_s", None, positive=True))
+        ro_r.done()
+    top.done()
+
+    scn = Scenario(name=name, description=description, source=source, arena_size=size,
+                   floor_color=floor_color, floor_texture=floor_texture,
+                   boxes=tuple(perimeter + walls + boxes), n_perimeter=len(perimeter),
+                   n_walls=len(walls), cylinders=tuple(cylinders), start=start,
+                   goal_region=goal_region, route=route)
+    _check_placement(scn, top)
+    return scn
+
+
+def _pair(r: _Reader, v: Any, where: str) -> tuple[float, float]:
+    if not isinstance(v, list) or len(v) != 2:
+        r.fail(where, f"expected [x, y], got {v!r}")
+    return r._number(v[0], f"{where}[0]"), r._number(v[1], f"{where}[1]")
+
+
+def _box_corners(b: Box) -> list[tuple[float, float]]:
+    c, s = math.cos(b.yaw), math.sin(b.yaw)
+    hx, hy = b.size[0] / 2, b.size[1] / 2
+    return [(b.center[0] + c * u - s * v, b.center[1] + s * u + c * v)
+            for u, v in ((hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy))]
+
+
+def _check_placement(scn: Scenario, top: _Reader) -> None:
+    """Start, destinations and goal region must be free, and each destination reachable."""
+    hx, hy = scn.half_extent
+    s = (scn.start.x, scn.start.y)
+    if abs(s[0]) > hx or abs(s[1]) > hy:
+        top.fail("start", f"({s[0]:g}, {s[1]:g}) lies outside the arena")
+    if (c := float(scn.clearance(np.array([s]))[0])) < START_CLEARANCE_M:
+        top.fail("start", f"({s[0]:g}, {s[1]:g}) is {'inside' if c < 0 else f'{c:.2f} m from'} "
+                 f"an obstacle; the robot needs {START_CLEARANCE_M} m")
+    if scn.route is not None:
+        free, xs, ys = free_grid(scn, PATH_CLEARANCE_M)
+        region = reachable(free, cell_of(xs, ys, s))
+        for i, d in enumerate(scn.route.destinations):
+            where = f"route.destinations[{i}]"
+            if abs(d[0]) > hx or abs(d[1]) > hy:
+                top.fail(where, f"({d[0]:g}, {d[1]:g}) lies outside the arena")
+            c = float(scn.clearance(np.array([d]))[0])
+            if c < DESTINATION_CLEARANCE_M:
+                top.fail(where, f"({d[0]:g}, {d[1]:g}) is "
+                         f"{'inside' if c < 0 else f'only {c:.2f} m from'} an obstacle; "
+                         f"destinations need {DESTINATION_CLEARANCE_M} m clearance")
+            if not region[cell_of(xs, ys, d)]:
+                top.fail(where, f"({d[0]:g}, {d[1]:g}) cannot be reached from the start "
+                         f"through gaps with {PATH_CLEARANCE_M} m clearance")
+    if scn.goal_region is not None:
+        g = scn.goal_region
+        gx, gy = np.meshgrid(np.linspace(*g.x, 41), np.linspace(*g.y, 41))
+        if (scn.clearance(np.stack([gx.ravel(), gy.ravel()], 1)) < g.clearance).all():
+            top.fail("goal_region", f"no point of the region has {g.clearance} m clearance "
+                     "to the obstacles")
