@@ -72,7 +72,8 @@ class NavEnv(gym.Env):
         config: the run configuration; its ``[env]`` section is used (defaults if None).
         depth_backend: the camera-mode range source; when None, ``env.depth_backend``
             decides (``"oracle"`` builds :class:`OracleDepth`; ``"service"`` needs the
-            actor process to pass its depth-service client here).
+            actor process to pass its depth-service client here). A string here sets
+            that ``env.depth_backend`` key.
         render_mode: ``"rgb_array"`` makes :meth:`render` return the camera frame.
         gui: show PyBullet's GUI (needs a display).
         **env_overrides: ``[env]`` keys, e.g. ``max_episode_steps=200``.
@@ -81,8 +82,10 @@ class NavEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, world: str = "env2", obs: str = "laser", config: RunConfig | None = None,
-                 depth_backend: DepthBackend | None = None, render_mode: str | None = None,
+                 depth_backend: DepthBackend | str | None = None, render_mode: str | None = None,
                  gui: bool = False, **env_overrides: Any):
+        if isinstance(depth_backend, str):
+            env_overrides["depth_backend"], depth_backend = depth_backend, None
         self.config = env_config(config, {**env_overrides, "world": str(world), "obs": obs})
         cfg = self.cfg = self.config.env
         if render_mode not in (None, *self.metadata["render_modes"]):

@@ -20,6 +20,7 @@ import numpy as np
 import pybullet as p
 from pybullet_utils.bullet_client import BulletClient
 
+from actors.meshes import box_mesh, cylinder_mesh, floor_mesh
 from actors.robot import (CAMERA_MOUNT_M, FLOOR, FLOOR_MASK, LASER_MOUNT_M, OBSTACLE,
                           OBSTACLE_MASK, Burger)
 from actors.scenario import Box, Cylinder, Scenario
@@ -103,6 +104,11 @@ class NavWorld:
                            cfg.range_max_m, cfg.laser_noise_std_m)
         self.camera = Camera(c, cfg.camera_width, cfg.camera_height, cfg.camera_hfov_deg)
         self._step = functools.partial(p.stepSimulation, physicsClientId=c._client)
+        self.default_appearance()
+        # Saved after one physics step, so that the state includes the wheels' contact
+        # manifolds: restoring it then also resets the solver's warm-start caches, which
+        # makes every episode independent of the ones before it.
+        self._step()
         self._saved = c.saveState()
 
     # ------------------------------------------------------------------ construction
@@ -111,8 +117,7 @@ class NavWorld:
         hx, hy = scn.half_extent
         floor = c.createMultiBody(
             0, c.createCollisionShape(p.GEOM_PLANE),
-            c.createVisualShape(p.GEOM_BOX, halfExtents=[hx + 0.5, hy + 0.5, 0.0005],
-                                visualFramePosition=[0, 0, -0.0005]))
+            c.createVisualShape(p.GEOM_MESH, **floor_mesh(hx + 0.5, hy + 0.5)))
         c.setCollisionFilterGroupMask(floor, -1, FLOOR, FLOOR_MASK)
         self.floor = floor
         self._surfaces.append((floor, scn.floor_color, scn.floor_texture))
@@ -124,13 +129,13 @@ class NavWorld:
     def _add_obstacle(self, o: Box | Cylinder) -> int:
         c = self.client
         if isinstance(o, Box):
-            half = [o.size[0] / 2, o.size[1] / 2, o.size[2] / 2]
+            half = (o.size[0] / 2, o.size[1] / 2, o.size[2] / 2)
             col = c.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half)
+            vis = c.createVisualShape(p.GEOM_MESH, **box_mesh(half))
             z, yaw = o.size[2] / 2, o.yaw
         else:
             col = c.createCollisionShape(p.GEOM_CYLINDER, radius=o.radius, height=o.height)
-            vis = c.createVisualShape(p.GEOM_CYLINDER, radius=o.radius, length=o.height)
+            vis = c.createVisualShape(p.GEOM_MESH, **cylinder_mesh(o.radius, o.height))
             z, yaw = o.height / 2, 0.0
         body = c.createMultiBody(0, col, vis, [o.center[0], o.center[1], z],
                                  c.getQuaternionFromEuler([0.0, 0.0, yaw]))

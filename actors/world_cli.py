@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import textwrap
 
 import numpy as np
 
@@ -77,7 +78,8 @@ def draw_map(ax, scn, beams: tuple[float, float, float, np.ndarray, np.ndarray] 
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"{scn.name}: {scn.description}" if scn.description else scn.name, fontsize=9)
+    title = f"{scn.name}: {scn.description}" if scn.description else scn.name
+    ax.set_title(textwrap.fill(title, 60), fontsize=9)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.85)
 
 
@@ -92,47 +94,59 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
     from actors.scenario import load_scenario
     from actors.sim import NavWorld
 
-    cfg = load_config(config, overrides or [])
+    cfg = load_config(config, overrides or []).env
     scn = load_scenario(world)
-    if not (camera or gui):
+    view = None
+    if camera or gui:
+        with NavWorld(scn, cfg, gui=gui) as sim:
+            if camera:
+                view = _start_view(sim)
+            if gui:
+                input("PyBullet GUI open; press Enter to close it and write the picture... ")
+    if view is None:
         fig, ax = plt.subplots(figsize=(6, 6))
         draw_map(ax, scn)
     else:
-        with NavWorld(scn, cfg.env, gui=gui) as sim:
-            s = scn.start
-            rgb, depth = sim.render_camera(s.x, s.y, s.yaw)
-            from protocol.camera import beam_angles
-            angles = beam_angles(cfg.env.n_beams, cfg.env.camera_width, cfg.env.camera_hfov_deg)
-            eye = sim.camera_eye(s.x, s.y, s.yaw)
-            beams = (eye[0], eye[1], s.yaw, angles, sim.camera_beam_ranges(s.x, s.y, s.yaw))
-            if gui:
-                input("PyBullet GUI open; press Enter to close it and write the picture... ")
-        if not camera:
-            fig, ax = plt.subplots(figsize=(6, 6))
-            draw_map(ax, scn)
-        else:
-            fig = plt.figure(figsize=(12, 5.2))
-            ax = fig.add_subplot(1, 3, 1)
-            draw_map(ax, scn, beams)
-            ax_rgb, ax_d = fig.add_subplot(1, 3, 2), fig.add_subplot(1, 3, 3)
-            ax_rgb.imshow(rgb)
-            ax_rgb.set_title(f"camera at the start ({rgb.shape[1]} x {rgb.shape[0]}, "
-                             f"{cfg.env.camera_hfov_deg:g} deg)", fontsize=9)
-            shown = np.clip(depth, 0.0, cfg.env.range_max_m * 2)
-            im = ax_d.imshow(shown, cmap="magma_r")
-            ax_d.set_title("ground-truth z-depth (m)", fontsize=9)
-            fig.colorbar(im, ax=ax_d, fraction=0.036, pad=0.03)
-            from protocol.camera import beam_columns
-            row = rgb.shape[0] // 2
-            for a in (ax_rgb, ax_d):
-                a.axhline(row, color="cyan", lw=0.6)
-                a.plot(beam_columns(cfg.env.n_beams, rgb.shape[1]), [row] * cfg.env.n_beams,
-                       "c|", ms=8)
-                a.set_xticks([])
-                a.set_yticks([])
+        fig = _camera_figure(scn, cfg, *view)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
+
+
+def _start_view(sim) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Camera frame, true depth and the camera's pseudo-laser beams at the start pose."""
+    from protocol.camera import beam_angles
+
+    s, cfg = sim.scenario.start, sim.cfg
+    rgb, depth = sim.render_camera(s.x, s.y, s.yaw)
+    eye = sim.camera_eye(s.x, s.y, s.yaw)
+    angles = beam_angles(cfg.n_beams, cfg.camera_width, cfg.camera_hfov_deg)
+    return rgb, depth, (eye[0], eye[1], s.yaw, angles, sim.camera_beam_ranges(s.x, s.y, s.yaw))
+
+
+def _camera_figure(scn, cfg, rgb: np.ndarray, depth: np.ndarray, beams: tuple):
+    """Map with the camera's beams | camera frame | ground-truth depth (Fig. 2 layout)."""
+    import matplotlib.pyplot as plt
+
+    from protocol.camera import beam_columns
+
+    fig = plt.figure(figsize=(12, 5.2))
+    draw_map(fig.add_subplot(1, 3, 1), scn, beams)
+    ax_rgb, ax_d = fig.add_subplot(1, 3, 2), fig.add_subplot(1, 3, 3)
+    ax_rgb.imshow(rgb)
+    ax_rgb.set_title(f"camera at the start ({rgb.shape[1]} x {rgb.shape[0]} px, "
+                     f"{cfg.camera_hfov_deg:g} deg)", fontsize=9)
+    im = ax_d.imshow(np.clip(depth, 0.0, 2 * cfg.range_max_m), cmap="magma_r")
+    ax_d.set_title("ground-truth z-depth (m); cyan: pseudo-laser samples", fontsize=9)
+    fig.colorbar(im, ax=ax_d, fraction=0.036, pad=0.03)
+    row = rgb.shape[0] // 2
+    for ax in (ax_rgb, ax_d):
+        ax.plot(beam_columns(cfg.n_beams, rgb.shape[1]), [row] * cfg.n_beams, "c|", ms=9,
+                mew=1.5)
+        ax.axhline(row, color="cyan", lw=0.5)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return fig
 
 
 def run(args: argparse.Namespace) -> int:

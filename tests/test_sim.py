@@ -172,16 +172,28 @@ def test_bumper_fires_on_a_sideways_scrape(world):
     assert bumped
 
 
-def test_reset_is_deterministic(world):
-    def run():
-        world.reset(0.0, 0.0, 0.3)
+def test_reset_is_deterministic_whatever_came_before():
+    def run(w: NavWorld):
+        w.reset(0.0, 0.0, 0.0)  # the start pose the world was built with
+        poses = []
         for k in range(25):
-            world.step(0.2, math.sin(k / 3))
-        return world.pose()
+            w.step(0.15, -math.cos(k / 3))  # turning from the first step on
+            poses.append(w.pose())
+        return poses
 
-    first = run()
-    world.step(0.1, -1.0)
-    assert run() == first
+    def one_step(w: NavWorld):
+        w.reset(0.0, 0.0, 0.0)
+        w.step(0.15, -1.0)
+        return w.pose()
+
+    with NavWorld(parse_scenario(room(), "test-room"), RunConfig().env) as w:
+        assert one_step(w) == one_step(w)  # the first episode of a fresh world, too
+        first = run(w)
+        w.reset(WALL_X - 0.2, 0.0, 0.0)  # an episode that ends against a wall
+        while not w.step(0.22, 0.0):
+            pass
+        w.render_camera(0.0, 0.0, 0.0)
+        assert run(w) == first  # bit for bit
 
 
 def test_randomised_appearance_changes_pixels_not_geometry(world):
