@@ -6,7 +6,7 @@ Observation, ``Box(n + 4,)`` float32 (n = ``env.n_beams``, 10 by default, so 14 
 index                 value                                                        range
 ====================  ==========================================================  =======
 0 .. n-1              ranges / ``range_max_m``, beams right (-fov/2) to left        [0, 1]
-n                     goal distance / ``goal_distance_max_m`` (saturates at 1)      [0, 1]
+n                     goal distance / 10 m (GOAL_DISTANCE_SCALE_M; saturates)      [0, 1]
 n+1                   goal angle / pi, relative to the heading, CCW positive       [-1, 1]
 n+2, n+3              previous action (v, w) in action units                       [-1, 1]
 ====================  ==========================================================  =======
@@ -19,15 +19,22 @@ action is the one that means "standing still" (v = 0 clipped to [v_min, v_max], 
 Action, ``Box([-1, -1], [1, 1])``: linear speed ``v = v_min + (a0 + 1) / 2 (v_max - v_min)``
 m/s and angular speed ``w = a1 w_max`` rad/s (CCW positive), held for ``control_dt_s``.
 
-Reward (Tran & Ly): ``r_arrive`` when the goal distance ``d_{t+1} <= goal_tolerance_m``;
-``r_collision`` when the bumper fires; otherwise ``c_r (d_t - d_{t+1})``.
+Reward (Tran & Ly), checked in the paper's order: ``r_arrive`` when the goal distance
+``d_{t+1} <= goal_tolerance_m``; else ``r_collision`` when the bumper fired during the
+step; else ``c_r (d_t - d_{t+1})``.
 
 Episodes. Training worlds (a ``[goal_region]``): on arrival a new random goal is drawn and
 the episode goes on; a collision terminates; ``max_episode_steps`` truncates; reset puts
 the robot at its start (plus uniform ``start_jitter_m``). Evaluation worlds (a
 ``[route]``): destinations in order; the run terminates after the last one or on a
 collision and is truncated at the time limit (``route.time_limit_s`` if the scenario sets
-it, else ``max_episode_steps``).
+it, else ``max_episode_steps``). The limit counts control steps since the reset.
+
+``info``: ``event`` ("none" | "arrived" | "collision" | "timeout"), ``goal_distance`` (m,
+to the current goal), ``position`` (x, y) m, ``yaw`` rad, ``travelled_m``, ``sim_time_s``,
+``goals_reached``, ``goal`` (x, y) m (after an arrival: the next goal), ``ranges_m``
+(float32 (n,), the metric ranges behind the observation) and, in camera mode, ``rgb``
+(the (H, W, 3) uint8 frame they came from).
 """
 
 from __future__ import annotations
@@ -76,7 +83,9 @@ class NavEnv(gym.Env):
             that ``env.depth_backend`` key.
         render_mode: ``"rgb_array"`` makes :meth:`render` return the camera frame.
         gui: show PyBullet's GUI (needs a display).
-        **env_overrides: ``[env]`` keys, e.g. ``max_episode_steps=200``.
+        **env_overrides: ``[env]`` keys, e.g. ``max_episode_steps=200``. (Through
+            ``gym.make``, ``max_episode_steps`` is taken by Gymnasium's own TimeLimit
+            wrapper; pass ``config=`` to set the env's limit and its "timeout" event.)
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -192,7 +201,8 @@ class NavEnv(gym.Env):
         if truncated and event == "none":
             event = "timeout"
         ranges = self._ranges()
-        return self._observe(ranges), float(reward), terminated, truncated, self._info(event, ranges)
+        info = self._info(event, ranges)
+        return self._observe(ranges), float(reward), terminated, truncated, info
 
     def render(self):
         """The robot's camera frame (H, W, 3) uint8 in ``rgb_array`` mode."""

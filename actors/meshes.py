@@ -39,7 +39,8 @@ def box_mesh(half: tuple[float, float, float]) -> Mesh:
                 p = [0.0, 0.0, 0.0]
                 p[axis], p[a], p[b] = sign * half[axis], su * half[a], sv * half[b]
                 verts.append(p)
-                uvs.append([(su + 1) * half[a] / TEXTURE_TILE_M, (sv + 1) * half[b] / TEXTURE_TILE_M])
+                uvs.append([(su + 1) * half[a] / TEXTURE_TILE_M,
+                            (sv + 1) * half[b] / TEXTURE_TILE_M])
                 n = [0.0, 0.0, 0.0]
                 n[axis] = sign
                 normals.append(n)

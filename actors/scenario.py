@@ -15,7 +15,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -217,7 +217,7 @@ class _Reader:
         self.table: dict[str, Any] = table
         self.used: set[str] = set()
 
-    def fail(self, field: str, problem: str) -> None:
+    def fail(self, field: str, problem: str) -> NoReturn:
         raise ScenarioError(f"{self.source}: {field}: {problem}")
 
     def path(self, key: str) -> str:
@@ -311,8 +311,7 @@ def resolve_world(world: str | Path) -> Path:
 def load_scenario(world: str | Path) -> Scenario:
     """Read and validate a scenario: a built-in name or a path to a TOML file."""
     path = resolve_world(world)
-    source = str(path) if not (isinstance(world, str) and world in BUILTIN_WORLDS) \
-        else f"{world} ({path.name})"
+    source = str(path)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -325,104 +324,118 @@ def parse_scenario(data: dict[str, Any], source: str, default_name: str = "world
     top = _Reader(source, data, "")
     name = top.string("name", default_name)
     description = top.string("description", "")
+    arena = _Arena.read(top.sub("arena"))
+    walls = [arena.wall(r) for r in top.tables("walls")]
+    boxes = [arena.box(r) for r in top.tables("boxes")]
+    cylinders = [arena.cylinder(r) for r in top.tables("cylinders")]
+    st = top.sub("start")
+    start = Pose2D(st.number("x"), st.number("y"), math.radians(st.number("yaw_deg", 0.0)))
+    st.done()
+    region_r, route_r = top.sub("goal_region", optional=True), top.sub("route", optional=True)
+    if (region_r is None) == (route_r is None):
+        top.fail("goal_region / route", "a world needs exactly one of [goal_region] "
+                 "(training) or [route] (evaluation)")
+    goal_region = arena.goal_region(region_r) if region_r is not None else None
+    route = _read_route(route_r) if route_r is not None else None
+    top.done()
+    scn = Scenario(name=name, description=description, source=source, arena_size=arena.size,
+                   floor_color=arena.floor_color, floor_texture=arena.floor_texture,
+                   boxes=tuple(arena.perimeter() + walls + boxes), n_perimeter=4,
+                   n_walls=len(walls), cylinders=tuple(cylinders), start=start,
+                   goal_region=goal_region, route=route)
+    _check_placement(scn, top)
+    return scn
 
-    arena = top.sub("arena")
-    size = arena.numbers("size_m", 2, positive=True)
-    wall_h = arena.number("wall_height_m", 0.5, positive=True)
-    wall_t = arena.number("wall_thickness_m", 0.1, positive=True)
-    wall_color = arena.color("wall_color", (0.85, 0.85, 0.82, 1.0))
-    wall_texture = arena.texture("wall_texture")
-    floor_color = arena.color("floor_color", (0.6, 0.6, 0.6, 1.0))
-    floor_texture = arena.texture("floor_texture")
-    arena.done()
-    hx, hy = size[0] / 2, size[1] / 2
 
-    # Perimeter walls stand just outside the interior so that it is exactly size_m.
-    perimeter = [Box((0.0, hy + wall_t / 2), (size[0] + 2 * wall_t, wall_t, wall_h), 0.0,
-                     wall_color, wall_texture),
-                 Box((0.0, -hy - wall_t / 2), (size[0] + 2 * wall_t, wall_t, wall_h), 0.0,
-                     wall_color, wall_texture),
-                 Box((hx + wall_t / 2, 0.0), (wall_t, size[1], wall_h), 0.0,
-                     wall_color, wall_texture),
-                 Box((-hx - wall_t / 2, 0.0), (wall_t, size[1], wall_h), 0.0,
-                     wall_color, wall_texture)]
+@dataclass
+class _Arena:
+    """The [arena] table, and the readers of everything that must fit inside it."""
 
-    def inside(where: str, r: _Reader, pts: list[tuple[float, float]], tol: float = 1e-6) -> None:
-        for px, py in pts:
-            if abs(px) > hx + tol or abs(py) > hy + tol:
-                r.fail(where, f"({px:g}, {py:g}) lies outside the {size[0]:g} x {size[1]:g} m "
-                       "arena (x in [-{0:g}, {0:g}], y in [-{1:g}, {1:g}])".format(hx, hy))
+    size: tuple[float, float]
+    wall_height: float
+    wall_thickness: float
+    wall_color: Color
+    wall_texture: str | None
+    floor_color: Color
+    floor_texture: str | None
 
-    walls: list[Box] = []
-    for w in top.tables("walls"):
-        a, b = w.numbers("from", 2), w.numbers("to", 2)
-        t = w.number("thickness_m", wall_t, positive=True)
-        length = math.dist(a, b)
-        if length <= 0:
-            w.fail(w.path("to"), "a wall needs two different end points")
-        box = Box(((a[0] + b[0]) / 2, (a[1] + b[1]) / 2), (length, t, w.number("height_m", wall_h,
-                  positive=True)), math.atan2(b[1] - a[1], b[0] - a[0]),
-                  w.color("color", wall_color), w.texture("texture"))
-        w.done()
-        inside(w.where, w, [a, b])
-        walls.append(box)
+    @classmethod
+    def read(cls, r: _Reader) -> _Arena:
+        arena = cls(r.numbers("size_m", 2, positive=True),
+                    r.number("wall_height_m", 0.5, positive=True),
+                    r.number("wall_thickness_m", 0.1, positive=True),
+                    r.color("wall_color", (0.85, 0.85, 0.82, 1.0)), r.texture("wall_texture"),
+                    r.color("floor_color", (0.6, 0.6, 0.6, 1.0)), r.texture("floor_texture"))
+        r.done()
+        return arena
 
-    boxes: list[Box] = []
-    for r in top.tables("boxes"):
+    def perimeter(self) -> list[Box]:
+        """Four walls just outside the interior, so that the free floor is exactly size."""
+        (sx, sy), t, h = self.size, self.wall_thickness, self.wall_height
+        look = (self.wall_color, self.wall_texture)
+        return [Box((0.0, sy / 2 + t / 2), (sx + 2 * t, t, h), 0.0, *look),
+                Box((0.0, -sy / 2 - t / 2), (sx + 2 * t, t, h), 0.0, *look),
+                Box((sx / 2 + t / 2, 0.0), (t, sy, h), 0.0, *look),
+                Box((-sx / 2 - t / 2, 0.0), (t, sy, h), 0.0, *look)]
+
+    def check_inside(self, r: _Reader, points: list[tuple[float, float]]) -> None:
+        hx, hy = self.size[0] / 2, self.size[1] / 2
+        for px, py in points:
+            if abs(px) > hx + 1e-6 or abs(py) > hy + 1e-6:
+                r.fail(r.where, f"({px:g}, {py:g}) lies outside the {self.size[0]:g} x "
+                       f"{self.size[1]:g} m arena (x in [{-hx:g}, {hx:g}], y in [{-hy:g}, {hy:g}])")
+
+    def wall(self, r: _Reader) -> Box:
+        a, b = r.numbers("from", 2), r.numbers("to", 2)
+        if math.dist(a, b) <= 0:
+            r.fail(r.path("to"), "a wall needs two different end points")
+        box = Box(((a[0] + b[0]) / 2, (a[1] + b[1]) / 2),
+                  (math.dist(a, b), r.number("thickness_m", self.wall_thickness, positive=True),
+                   r.number("height_m", self.wall_height, positive=True)),
+                  math.atan2(b[1] - a[1], b[0] - a[0]), r.color("color", self.wall_color),
+                  r.texture("texture"))
+        r.done()
+        self.check_inside(r, [a, b])
+        return box
+
+    def box(self, r: _Reader) -> Box:
         box = Box(r.numbers("center", 2), r.numbers("size_m", 3, positive=True),
                   math.radians(r.number("yaw_deg", 0.0)), r.color("color", (0.55, 0.4, 0.25, 1.0)),
                   r.texture("texture"))
         r.done()
-        inside(r.where, r, _box_corners(box))
-        boxes.append(box)
+        self.check_inside(r, box_corners(box))
+        return box
 
-    cylinders: list[Cylinder] = []
-    for r in top.tables("cylinders"):
+    def cylinder(self, r: _Reader) -> Cylinder:
         cyl = Cylinder(r.numbers("center", 2), r.number("radius_m", positive=True),
                        r.number("height_m", positive=True), r.color("color", (0.3, 0.45, 0.7, 1.0)),
                        r.texture("texture"))
         r.done()
         (cx, cy), rad = cyl.center, cyl.radius
-        inside(r.where, r, [(cx - rad, cy - rad), (cx + rad, cy + rad)])
-        cylinders.append(cyl)
+        self.check_inside(r, [(cx - rad, cy - rad), (cx + rad, cy + rad)])
+        return cyl
 
-    st = top.sub("start")
-    start = Pose2D(st.number("x"), st.number("y"), math.radians(st.number("yaw_deg", 0.0)))
-    st.done()
-
-    gr_r, ro_r = top.sub("goal_region", optional=True), top.sub("route", optional=True)
-    if (gr_r is None) == (ro_r is None):
-        top.fail("goal_region / route", "a world needs exactly one of [goal_region] "
-                 "(training) or [route] (evaluation)")
-    goal_region = route = None
-    if gr_r is not None:
-        goal_region = GoalRegion(gr_r.numbers("x", 2), gr_r.numbers("y", 2),
-                                 gr_r.number("clearance_m", DESTINATION_CLEARANCE_M, positive=True),
-                                 gr_r.number("min_distance_m", 1.0))
-        gr_r.done()
+    def goal_region(self, r: _Reader) -> GoalRegion:
+        region = GoalRegion(r.numbers("x", 2), r.numbers("y", 2),
+                            r.number("clearance_m", DESTINATION_CLEARANCE_M, positive=True),
+                            r.number("min_distance_m", 1.0))
+        r.done()
         for axis in ("x", "y"):
-            lo, hi = getattr(goal_region, axis)
+            lo, hi = getattr(region, axis)
             if lo >= hi:
-                gr_r.fail(gr_r.path(axis), f"expected [min, max] with min < max, got [{lo}, {hi}]")
-        inside(gr_r.where, gr_r, [(goal_region.x[0], goal_region.y[0]),
-                                  (goal_region.x[1], goal_region.y[1])])
-    if ro_r is not None:
-        raw = ro_r.raw("destinations")
-        if not isinstance(raw, list) or not raw:
-            ro_r.fail(ro_r.path("destinations"), "expected a non-empty list of [x, y] pairs")
-        dests = tuple(_pair(ro_r, v, f"{ro_r.path('destinations')}[{i}]")
-                      for i, v in enumerate(raw))
-        route = Route(dests, ro_r.number("time_limit_s", None, positive=True))
-        ro_r.done()
-    top.done()
+                r.fail(r.path(axis), f"expected [min, max] with min < max, got [{lo}, {hi}]")
+        self.check_inside(r, [(region.x[0], region.y[0]), (region.x[1], region.y[1])])
+        return region
 
-    scn = Scenario(name=name, description=description, source=source, arena_size=size,
-                   floor_color=floor_color, floor_texture=floor_texture,
-                   boxes=tuple(perimeter + walls + boxes), n_perimeter=len(perimeter),
-                   n_walls=len(walls), cylinders=tuple(cylinders), start=start,
-                   goal_region=goal_region, route=route)
-    _check_placement(scn, top)
-    return scn
+
+def _read_route(r: _Reader) -> Route:
+    raw = r.raw("destinations")
+    if not isinstance(raw, list) or not raw:
+        r.fail(r.path("destinations"), "expected a non-empty list of [x, y] pairs")
+    dests = tuple(_pair(r, v, f"{r.path('destinations')}[{i}]") for i, v in enumerate(raw))
+    route = Route(dests, r.number("time_limit_s", None, positive=True))
+    r.done()
+    return route
 
 
 def _pair(r: _Reader, v: Any, where: str) -> tuple[float, float]:
@@ -431,7 +444,8 @@ def _pair(r: _Reader, v: Any, where: str) -> tuple[float, float]:
     return r._number(v[0], f"{where}[0]"), r._number(v[1], f"{where}[1]")
 
 
-def _box_corners(b: Box) -> list[tuple[float, float]]:
+def box_corners(b: Box) -> list[tuple[float, float]]:
+    """The four floor-plane corners (x, y) of a box, in metres."""
     c, s = math.cos(b.yaw), math.sin(b.yaw)
     hx, hy = b.size[0] / 2, b.size[1] / 2
     return [(b.center[0] + c * u - s * v, b.center[1] + s * u + c * v)

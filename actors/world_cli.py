@@ -32,18 +32,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(show)
 
 
-def draw_map(ax, scn, beams: tuple[float, float, float, np.ndarray, np.ndarray] | None = None) -> None:
+Beams = tuple[float, float, float, np.ndarray, np.ndarray]  # x, y, yaw, angles, ranges
+
+
+def draw_map(ax, scn, beams: Beams | None = None) -> None:
     """Top-down map of a scenario on a matplotlib axis (metres, x right, y up). With
     ``beams`` = (x, y, yaw, angles, ranges) it also draws those rays from (x, y)."""
     from matplotlib.patches import Circle, Polygon, Rectangle
 
-    from actors.scenario import _box_corners
+    from actors.scenario import box_corners
 
     hx, hy = scn.half_extent
     ax.add_patch(Rectangle((-hx, -hy), 2 * hx, 2 * hy, color=scn.floor_color[:3], alpha=0.35,
                            zorder=0))
     for i, b in enumerate(scn.boxes):
-        corners = np.array(_box_corners(b))[[0, 1, 3, 2]]
+        corners = np.array(box_corners(b))[[0, 1, 3, 2]]
         edge = "black" if i < scn.n_perimeter + scn.n_walls else "0.25"
         ax.add_patch(Polygon(corners, closed=True, facecolor=b.color[:3], edgecolor=edge,
                              lw=0.6, zorder=2))

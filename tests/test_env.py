@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import math
 import warnings
 
@@ -12,6 +13,7 @@ import pytest
 import actors  # noqa: F401  (registers zenav/Nav-v0)
 from actors.env import GOAL_DISTANCE_SCALE_M, NavEnv
 from actors.robot import BODY_X_M
+from actors.scenario import cell_of, free_grid
 from protocol.config import ConfigError, load_config
 
 FORWARD, STOP = np.array([1.0, 0.0], np.float32), np.array([-1.0, 0.0], np.float32)
@@ -215,6 +217,62 @@ def test_evaluation_world_visits_destinations_in_order(eval1):
         if not terminated:
             assert info["goal"] == dests[i + 1]
     assert total == 6 * 150.0
+
+
+def grid_path(scn, a, b, clearance: float = 0.3) -> list[tuple[float, float]]:
+    """Waypoints from a to b through cells with ``clearance`` (8-connected BFS)."""
+    free, xs, ys = free_grid(scn, clearance)
+    start, goal = cell_of(xs, ys, a), cell_of(xs, ys, b)
+    prev, queue = {start: None}, collections.deque([start])
+    while queue and goal not in prev:
+        r, c = queue.popleft()
+        for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)):
+            n = (r + dr, c + dc)
+            if 0 <= n[0] < free.shape[0] and 0 <= n[1] < free.shape[1] and free[n] \
+                    and n not in prev:
+                prev[n] = (r, c)
+                queue.append(n)
+    path, cell = [], goal
+    while cell is not None:
+        path.append((xs[cell[1]], ys[cell[0]]))
+        cell = prev[cell]
+    return path[::-1]
+
+
+@pytest.mark.parametrize("name", ["eval1", "eval2"])
+def test_evaluation_routes_are_drivable(name):
+    """A planner on the occupancy grid plus a pure-pursuit controller drives the whole
+    route with the real physics: every destination, in order, without a collision. The
+    return then tells the straight-line length, as in DESIGN.md section 1."""
+    env = NavEnv(name)
+    try:
+        _, info = env.reset(seed=0)
+        cfg, route = env.cfg, env.scenario.route
+        total, terminated = 0.0, False
+        for i, dest in enumerate(route.destinations):
+            path, k = grid_path(env.scenario, info["position"], dest), 0
+            while True:
+                (x, y), yaw = info["position"], info["yaw"]
+                while k < len(path) - 1 and math.dist(path[k], (x, y)) < 0.3:
+                    k += 1
+                err = math.remainder(math.atan2(path[k][1] - y, path[k][0] - x) - yaw, math.tau)
+                v = cfg.v_max * max(0.0, math.cos(err)) ** 4
+                w = max(-cfg.w_max, min(cfg.w_max, 2.5 * err))
+                action = [2 * (v - cfg.v_min) / (cfg.v_max - cfg.v_min) - 1, w / cfg.w_max]
+                _, reward, terminated, truncated, info = env.step(action)
+                total += reward
+                if info["event"] != "none":
+                    break
+            assert info["event"] == "arrived" and info["goals_reached"] == i + 1, info["event"]
+        assert terminated and info["sim_time_s"] < route.time_limit_s
+        # Each leg's progress is paid but for the last step into the 0.2 m circle, and the
+        # next leg starts where the robot arrived, up to 0.2 m off the destination.
+        straight = (total - 6 * cfg.r_arrive) / cfg.c_r
+        length = env.scenario.route_length_m
+        assert abs(straight - length) < 6 * 2 * cfg.goal_tolerance_m
+        assert info["travelled_m"] > 1.1 * length  # the obstacles force detours
+    finally:
+        env.close()
 
 
 def test_evaluation_world_ends_on_a_collision(eval1):
