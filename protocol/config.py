@@ -159,6 +159,12 @@ class RecorderSection:
     chunk_size: int = _f(262_144, "MCAP chunk size in bytes", min=1024)
     flush_interval_s: float = _f(1.0, "close a chunk at least this often", min=0.01)
     camera_every: int = _f(10, "record every k-th camera frame as CompressedImage", min=1)
+    foxglove: bool = _f(True, "also write Foxglove channels (pose, scan, tf, camera, "
+                        "episodes, metrics) next to the raw ones")
+    viz_hz: float = _f(30.0, "Foxglove pose / scan / tf per actor at most this often "
+                       "(wall-clock Hz of the rows; 0 = every env step)", min=0.0)
+    image_format: str = _f("jpeg", "encoding of recorded camera frames",
+                           choices=("jpeg", "png"))
 
 
 @dataclass
@@ -319,3 +325,18 @@ def describe() -> str:
 __all__ = ["ConfigError", "RunConfig", "load_config", "parse_override", "describe"] + [
     n for n, v in dict(globals()).items() if isinstance(v, type) and n.endswith("Section")
 ]
+
+
+apply_table = _apply
+"""Public name of the table overlay: ``apply_table(cfg, {"env": {...}}, source)``."""
+
+
+def config_from_toml(text: str, source: str = "run config") -> RunConfig:
+    """A RunConfig from TOML text (how spawned children receive their configuration)."""
+    cfg = RunConfig()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    _apply(cfg, data, source)
+    return cfg
