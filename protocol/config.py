@@ -326,17 +326,3 @@ __all__ = ["ConfigError", "RunConfig", "load_config", "parse_override", "describ
     n for n, v in dict(globals()).items() if isinstance(v, type) and n.endswith("Section")
 ]
 
-
-apply_table = _apply
-"""Public name of the table overlay: ``apply_table(cfg, {"env": {...}}, source)``."""
-
-
-def config_from_toml(text: str, source: str = "run config") -> RunConfig:
-    """A RunConfig from TOML text (how spawned children receive their configuration)."""
-    cfg = RunConfig()
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    _apply(cfg, data, source)
-    return cfg
