@@ -1,15 +1,19 @@
 """Environment speed against the raw PyBullet floor, in one process and one thread.
 
-For each observation mode (laser, camera) this measures:
-- ``*_env_steps_per_s``: ``NavEnv.step`` with random actions (resets included, as a
-  training loop would do them);
-- ``*_raw_floor_steps_per_s``: what one env step cannot avoid, on the same world and
-  client: ``control_dt_s / physics_dt_s`` bare ``stepSimulation`` calls plus one
-  ``rayTestBatch`` of the laser's rays (laser) or one ``getCameraImage`` (camera);
-- ``ratio_*_env_to_floor`` = env / floor (target: >= 0.75).
+For each observation mode (laser, camera), on the same world, ``NavEnv.step`` runs with
+uniformly random actions, resets included (as a training loop does them), and the
+PyBullet calls an env step cannot avoid are timed inside that very run: the
+``control_dt_s / physics_dt_s`` ``stepSimulation`` calls plus the one ``rayTestBatch``
+(laser) or ``getCameraImage`` (camera). So the floor sees exactly the contacts, motions
+and views the env saw, and machine load hits both figures alike.
 
-Env and floor run in alternating rounds; each figure is the median over rounds, which
-keeps the ratio fair on a machine shared with other work.
+- ``*_env_steps_per_s``: env steps / wall time of the run (the timers' own cost, about
+  1 % of a laser step, counts against the env);
+- ``*_raw_floor_steps_per_s``: env steps / time inside the unavoidable calls;
+- ``ratio_*_env_to_floor`` = env / floor, the share of env time that is raw simulation
+  (target >= 0.75).
+
+Figures are medians over rounds. Usage::
 
     python bench/env_speed.py [--world env2] [--steps 2000] [--rounds 5]
 """
@@ -18,72 +22,63 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import statistics
 import time
 
 import numpy as np
-import pybullet as p
+import pybullet
 
 from actors.env import NavEnv
-from actors.robot import RAY_HIT_MASK
 
 
-def env_rate(env: NavEnv, actions: np.ndarray) -> float:
-    """Env steps per second over ``actions`` (resetting when an episode ends)."""
-    t0 = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    return len(actions) / (time.perf_counter() - t0)
+def timed_run(env: NavEnv, seed: int, actions: np.ndarray) -> tuple[float, float]:
+    """(wall seconds, seconds inside the unavoidable PyBullet calls) for ``len(actions)``
+    env steps from a reset with ``seed``."""
+    spent = [0.0]
 
+    def timed(fn):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[0] += time.perf_counter() - t0
+        return wrapper
 
-def floor_rate(env: NavEnv, steps: int, mode: str) -> float:
-    """Raw PyBullet calls per env step, as steps per second (same client and world)."""
-    w = env.world
-    cid, n_sub, body = w.client._client, w.substeps, w.robot.body
-    laser, cam = w.laser, w.camera
-    light = cam.lighting.kwargs()
-    # The robot drives a small circle: a rolling robot costs the physics more than a
-    # resting one, the camera sweeps through varied views (render cost depends on the
-    # view), and the circle keeps the robot clear of obstacles.
-    w.robot.drive(0.1, 1.0)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        for _ in range(n_sub):
-            p.stepSimulation(physicsClientId=cid)
-        if mode == "laser":
-            p.rayTestBatch(laser._from, laser._to, parentObjectUniqueId=body, parentLinkIndex=-1,
-                           collisionFilterMask=RAY_HIT_MASK, physicsClientId=cid)
-        else:
-            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
-            yaw = p.getEulerFromQuaternion(orn)[2]
-            eye = (pos[0], pos[1], 0.1)
-            view = p.computeViewMatrix(eye, (eye[0] + math.cos(yaw), eye[1] + math.sin(yaw),
-                                             0.1), (0, 0, 1), physicsClientId=cid)
-            p.getCameraImage(cam.width, cam.height, view, cam._proj, renderer=p.ER_TINY_RENDERER,
-                             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=cid, **light)
-    return steps / (time.perf_counter() - t0)
+    world = env.world
+    step, ray, render = world._step, world.laser._ray, pybullet.getCameraImage
+    world._step, world.laser._ray = timed(step), timed(ray)
+    pybullet.getCameraImage = timed(render)  # actors.sensors calls it through the module
+    try:
+        env.reset(seed=seed)
+        spent[0] = 0.0
+        t0 = time.perf_counter()
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+        wall = time.perf_counter() - t0
+    finally:
+        world._step, world.laser._ray, pybullet.getCameraImage = step, ray, render
+    return wall, spent[0]
 
 
 def measure(mode: str, world: str, steps: int, rounds: int, seed: int) -> dict[str, float]:
     env = NavEnv(world, obs=mode)
     rng = np.random.default_rng(seed)
     try:
-        env.reset(seed=seed)
-        env_rate(env, rng.uniform(-1, 1, (steps // 10, 2)).astype(np.float32))  # warm-up
-        envs, floors = [], []
-        for _ in range(rounds):
-            envs.append(env_rate(env, rng.uniform(-1, 1, (steps, 2)).astype(np.float32)))
-            env.reset()
-            floors.append(floor_rate(env, steps, mode))
+        timed_run(env, seed, rng.uniform(-1, 1, (max(steps // 10, 10), 2)))  # warm-up
+        runs = [timed_run(env, seed + r, rng.uniform(-1, 1, (steps, 2)).astype(np.float32))
+                for r in range(rounds)]
     finally:
         env.close()
-    e, f = statistics.median(envs), statistics.median(floors)
-    return {f"{mode}_env_steps_per_s": round(e, 1), f"{mode}_raw_floor_steps_per_s": round(f, 1),
-            f"ratio_{mode}_env_to_floor": round(e / f, 3)}
+    env_rate = statistics.median(steps / wall for wall, _ in runs)
+    floor_rate = statistics.median(steps / raw for _, raw in runs)
+    ratio = statistics.median(raw / wall for wall, raw in runs)
+    return {f"{mode}_env_steps_per_s": round(env_rate, 1),
+            f"{mode}_raw_floor_steps_per_s": round(floor_rate, 1),
+            f"ratio_{mode}_env_to_floor": round(ratio, 3)}
 
 
 def main() -> None:
@@ -96,7 +91,7 @@ def main() -> None:
     out: dict[str, object] = {"world": args.world, "rounds": args.rounds,
                               "cpu_count": os.cpu_count()}
     out.update(measure("laser", args.world, args.steps, args.rounds, args.seed))
-    # A camera step is about 10x dearer; a tenth of the steps gives similar wall time.
+    # A camera step costs about 10x a laser step: a tenth of the steps, similar wall time.
     out.update(measure("camera", args.world, max(args.steps // 10, 20), args.rounds, args.seed))
     print(json.dumps(out))
 
