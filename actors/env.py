@@ -33,7 +33,8 @@ it, else ``max_episode_steps``). The limit counts control steps since the reset.
 ``info``: ``event`` ("none" | "arrived" | "collision" | "timeout"), ``goal_distance`` (m,
 to the current goal), ``position`` (x, y) m, ``yaw`` rad, ``travelled_m``, ``sim_time_s``,
 ``goals_reached``, ``goal`` (x, y) m (after an arrival: the next goal), ``ranges_m``
-(float32 (n,), the metric ranges behind the observation) and, in camera mode, ``rgb``
+(float32 (n,), the metric ranges behind the observation, at ``NavEnv.beam_angles``)
+and, in camera mode, ``rgb``
 (the (H, W, 3) uint8 frame they came from).
 """
 
@@ -47,9 +48,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from actors.scenario import Scenario, load_scenario
+from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.sensors import DepthBackend, OracleDepth
 from actors.sim import NavWorld
+from protocol.camera import beam_angles
 from protocol.config import ConfigError, RunConfig
 from protocol.config import _apply as apply_table
 
@@ -269,8 +271,6 @@ class NavEnv(gym.Env):
         j = self.cfg.start_jitter_m
         if j <= 0.0:
             return x, y
-        from actors.scenario import START_CLEARANCE_M
-
         cand = np.array([x, y]) + self.np_random.uniform(-j, j, (_GOAL_TRIES, 2))
         ok = self.scenario.clearance(cand) >= START_CLEARANCE_M + 0.05
         if not ok.any():
@@ -285,6 +285,15 @@ class NavEnv(gym.Env):
         self.world.teleport(x, y, yaw)
         self._pose = (x, y, yaw)
         self._dist = math.hypot(self._goal[0] - x, self._goal[1] - y)
+
+    @property
+    def beam_angles(self) -> np.ndarray:
+        """Angles (rad, float64 (n,), right to left, relative to the heading) of the
+        ranges in the observation: the laser's, or the camera beams' in camera mode."""
+        if self._camera:
+            c = self.cfg
+            return beam_angles(c.n_beams, c.camera_width, c.camera_hfov_deg)
+        return self.world.laser.angles.copy()
 
     @property
     def goal(self) -> tuple[float, float]:

@@ -87,11 +87,13 @@ class NavWorld:
         self.substeps = control_substeps(cfg)
         self.client = c = _connect(gui)
         c.setGravity(0.0, 0.0, -GRAVITY)
-        # Pyramid (not cone) friction: the same driving within 1-2 % (see the tests) at
-        # half the cost of a physics step while the wheels roll.
+        # Pyramid (not cone) friction: driving distance and heading agree with cone
+        # friction within 1-2 % (measured when choosing it), at half the cost of a
+        # physics step while the wheels roll.
         c.setPhysicsEngineParameter(fixedTimeStep=cfg.physics_dt_s, numSubSteps=0,
                                     deterministicOverlappingPairs=1, enableConeFriction=0)
         self._textures: dict[str, int] = {}
+        self._random_pool: list[int] = []  # texture ids for randomise_appearance
         # (body, scenario colour, scenario texture) of every visible static object.
         self._surfaces: list[tuple[int, tuple, str | None]] = []
         self._build_static(scenario)
@@ -164,7 +166,7 @@ class NavWorld:
         for depth-network training on simulator data). Geometry is untouched. Textures come
         from a pool of ``pool_size`` random variants generated on first use (PyBullet never
         frees a texture, so the pool keeps memory bounded)."""
-        if not hasattr(self, "_random_pool"):
+        if not self._random_pool:
             self._random_pool = [self._texture(TEXTURE_NAMES[i % len(TEXTURE_NAMES)], rng)
                                  for i in range(pool_size)]
         for body, _, _ in self._surfaces:

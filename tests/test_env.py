@@ -48,6 +48,7 @@ def test_spaces_and_observation_layout(env1):
                 "goals_reached", "goal"):
         assert key in info
     assert info["event"] == "none" and info["position"] == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert env1.beam_angles == pytest.approx(np.linspace(-math.pi / 2, math.pi / 2, 10))
 
 
 def test_action_maps_linearly_to_speeds():
@@ -320,6 +321,7 @@ def test_camera_mode_uses_the_oracle_by_default():
         assert rgb.shape == (96, 128, 3) and rgb.dtype == np.uint8
         x, y = info["position"]
         truth = env.world.camera_beam_ranges(x, y, info["yaw"])
+        assert np.abs(env.beam_angles).max() < math.radians(40)  # within the camera's FOV
         assert info["ranges_m"] == pytest.approx(truth, rel=0.015, abs=0.005)
         assert obs[:10] == pytest.approx(info["ranges_m"] / 3.5)
         obs, *_ = env.step(env.action_space.sample())
