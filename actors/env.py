@@ -53,7 +53,7 @@ from actors.sensors import DepthBackend, OracleDepth
 from actors.sim import NavWorld
 from protocol.camera import beam_angles
 from protocol.config import ConfigError, RunConfig
-from protocol.config import _apply as apply_table
+from protocol.config import apply_table
 
 EVENTS = ("none", "arrived", "collision", "timeout")
 # Goal distance that maps to observation 1.0; farther goals saturate. A fixed scale (not

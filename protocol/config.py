@@ -89,8 +89,8 @@ class ActorsSection:
     first_id: int = _f(0, "id of the first actor; ids never collide across machines", min=0)
     batch_size: int = _f(64, "transitions per published batch", min=1, max=65536)
     max_delay_s: float = _f(0.25, "publish a partial batch after this long", min=0.0)
-    random_steps: int = _f(1000, "act uniformly at random until this many steps and "
-                           "weights have arrived", min=0)
+    random_steps: int = _f(0, "act uniformly at random for at least this many steps "
+                           "(always until the first weights arrive)", min=0)
     restart: bool = _f(True, "zenav up restarts an actor that died")
     threads: int = _f(1, "torch / BLAS threads per actor", min=1)
 
@@ -104,6 +104,9 @@ class LearnerSection:
     batch_size: int = _f(128, "minibatch size (paper)", min=1)
     warmup_steps: int = _f(1000, "transitions in the buffer before the first update", min=0)
     utd_ratio: float = _f(1.0, "gradient updates per received transition", min=0.0)
+    max_behind: int = _f(2000, "rate limiter: stop taking transitions while this many "
+                         "updates are owed (backpressure slows the actors); 0 = never "
+                         "(updates decoupled from data)", min=0)
     broadcast_every: int = _f(200, "broadcast weights every K updates", min=1)
     checkpoint_every_s: float = _f(120.0, "periodic checkpoint interval", min=1.0)
     save_replay: bool = _f(True, "store the replay buffer in checkpoints")
@@ -326,3 +329,17 @@ __all__ = ["ConfigError", "RunConfig", "load_config", "parse_override", "describ
     n for n, v in dict(globals()).items() if isinstance(v, type) and n.endswith("Section")
 ]
 
+
+apply_table = _apply
+"""Public name of the table overlay: ``apply_table(cfg, {"env": {...}}, source)``."""
+
+
+def config_from_toml(text: str, source: str = "run config") -> RunConfig:
+    """A RunConfig from TOML text (how spawned children receive their configuration)."""
+    cfg = RunConfig()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    _apply(cfg, data, source)
+    return cfg
