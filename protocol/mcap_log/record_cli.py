@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
 from protocol.mcap_log.cli_common import (
     add_config_arguments, add_zenoh_arguments, config_from_args,
 )
-from protocol.mcap_log.recorder import Recorder
-from protocol.session import open_session
+from protocol.mcap_log.recorder import RecordStats, record_until_stopped
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,42 +29,30 @@ def out_path(cfg_path: str, run_dir: str, out: str | None) -> Path:
     return Path(out or cfg_path or Path(run_dir) / "run.mcap")
 
 
+def _progress(elapsed_s: float, stats: RecordStats) -> None:
+    print(f"  {elapsed_s:7.1f} s  {stats.received} received, {stats.total_messages} "
+          f"written", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     path = out_path(cfg.recorder.path, cfg.run.run_dir, args.out)
-    stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    session = open_session(cfg, "recorder", args.listen or None)
-    recorder = Recorder(cfg, path, session=session).start()
     print(f"zenav record: zenav/{cfg.run.name}/** -> {path} (Ctrl-C to stop)", flush=True)
     t0 = time.monotonic()
-    next_progress = t0 + args.progress_every if args.progress_every > 0 else float("inf")
-    try:
-        while not stop.wait(0.2):
-            now = time.monotonic()
-            if args.duration is not None and now - t0 >= args.duration:
-                break
-            if now >= next_progress:
-                next_progress = now + args.progress_every
-                print(f"  {now - t0:7.1f} s  {recorder.stats.received} received, "
-                      f"{recorder.stats.total_messages} written", flush=True)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        stats = recorder.stop()
-        session.close()
-        signal.signal(signal.SIGTERM, previous)
+    every = args.progress_every
+    stats = record_until_stopped(cfg, path, args.listen or None, args.duration,
+                                 _progress if every > 0 else None, every or 1.0)
     w = stats.write
-    elapsed = time.monotonic() - t0
-    print(f"zenav record: {path}: {stats.received} samples received in {elapsed:.1f} s, "
-          f"{w.total_messages} messages on {len(w.messages)} channels, "
-          f"{w.file_bytes / 1e6:.2f} MB; {stats.invalid} undecodable, {stats.errors} errors")
+    print(f"zenav record: {path}: {stats.received} samples received in "
+          f"{time.monotonic() - t0:.1f} s, {w.total_messages} messages on "
+          f"{len(w.messages)} channels, {w.file_bytes / 1e6:.2f} MB; {stats.invalid} "
+          f"undecodable, {stats.errors} errors")
     for topic in sorted(w.messages):
         print(f"  {topic}: {w.messages[topic]}")
     return 0 if stats.errors == 0 else 1
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # python -m protocol.mcap_log.record_cli (tests, bench)
     parser = argparse.ArgumentParser(prog="zenav record")
     add_arguments(parser)
     sys.exit(run(parser.parse_args()))

@@ -32,8 +32,10 @@ from __future__ import annotations
 import json
 import logging
 import re
+import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,8 +56,9 @@ from protocol.session import declare_publisher, open_session
 log = logging.getLogger(__name__)
 
 RAW_ENCODING = "msgpack"
-QUEUE_CAPACITY = 8192
-"""Samples the FIFO holds before it blocks Zenoh (and, through BLOCK, the publishers)."""
+QUEUE_CAPACITY = 1024
+"""Samples the FIFO holds before it blocks Zenoh (and, through BLOCK, the publishers):
+about 12 MB of 64-row batches, seconds of a 4-actor run."""
 _IDLE_SLEEP_S = 0.005
 
 _KIND_SCHEMA = {"transitions": "transitions", "episodes": "episode", "metrics": "metrics",
@@ -273,6 +276,39 @@ class Recorder:
             if ranges is not None:
                 self._json(writer, fg.topic(aid, "scan"), "foxglove.LaserScan",
                            fg.laser_scan(t, aid, ranges[j], self._scan), t)
+
+
+def record_until_stopped(cfg: RunConfig, out_path: str | Path, listen: list[str] | None = None,
+                         duration_s: float | None = None,
+                         progress: Callable[[float, RecordStats], None] | None = None,
+                         progress_every_s: float = 10.0) -> RecordStats:
+    """Record in this process until SIGTERM / SIGINT (or ``duration_s`` seconds), then
+    close the file cleanly. The entry point of ``zenav record`` and of a recorder child
+    process (``spawn`` it with a picklable RunConfig; stop it with SIGTERM).
+
+    ``listen``: endpoints of the recorder's own session; ``progress(elapsed_s, stats)``
+    is called every ``progress_every_s`` seconds."""
+    stop = threading.Event()
+    handler = lambda *_: stop.set()  # noqa: E731
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    session = open_session(cfg, "recorder", listen)
+    recorder = Recorder(cfg, out_path, session=session).start()
+    t0 = time.monotonic()
+    next_progress = t0 + progress_every_s
+    try:
+        while not stop.wait(0.1):
+            now = time.monotonic()
+            if duration_s is not None and now - t0 >= duration_s:
+                break
+            if progress is not None and now >= next_progress:
+                next_progress = now + progress_every_s
+                progress(now - t0, recorder.stats)
+    finally:
+        stats = recorder.stop()
+        session.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    return stats
 
 
 def _zenoh_time_ns(sample: zenoh.Sample) -> int | None:

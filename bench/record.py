@@ -1,0 +1,159 @@
+"""Recorder benchmark: messages/s and MB/s the MCAP recorder sustains, and its CPU share.
+
+Two processes: a spawned publisher (an in-process Zenoh router plus four laser-actor
+stand-ins putting real TransitionBatch messages, 64 rows with ``pose`` and
+``ranges_m`` columns, with the transitions QoS: reliable, BLOCK) and this process,
+which runs only the Recorder (its Zenoh session, subscriber and writer thread). The
+publisher puts as fast as it can for ``--seconds``; with BLOCK congestion control and a
+bounded FIFO a slower recorder slows the publisher, so the measured rate is what the
+recorder sustains. CPU share = this process's CPU seconds (all threads) / wall seconds.
+
+Modes, each with a fresh file: ``raw`` (recorder.foxglove off: raw channels only),
+``foxglove`` (the default: Foxglove pose / tf / scan at recorder.viz_hz = 30 Hz per
+actor) and ``foxglove_all_rows`` (viz_hz = 0: three JSON messages per env step, the
+worst case). ``--chunk-size`` compares chunking: the file / payload byte ratio.
+
+Not yet measured here: the issue's ``zenav up`` comparison (env steps/s with recording
+on vs off); it needs ``zenav up``. ``cpu_s_per_million_rows`` gives the cost to weigh
+against a run's env steps/s meanwhile. Prints one JSON object.
+
+    python bench/record.py [--seconds 3] [--actors 4] [--batch-size 64]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import resource
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from protocol.config import RunConfig  # noqa: E402
+
+RUN = "benchrec"
+OBS_DIM, N_RANGES = 14, 10  # the paper's state; 10 laser beams
+
+
+def _publisher(endpoint: str, actors: int, batch_size: int, control: mp.Queue,
+               done: mp.Queue) -> None:
+    """Router + publishers. On ("go", seconds): put batches round-robin over the actors'
+    keys for that long, then report ("sent", batches, rows, payload bytes)."""
+    from protocol.keys import Keys
+    from protocol.messages import TransitionBatch
+    from protocol.session import start_router, transitions_publisher, wait_matching
+
+    router = start_router([endpoint])
+    keys = Keys(RUN)
+    pubs = [transitions_publisher(router, keys, a) for a in range(actors)]
+    rng = np.random.default_rng(0)
+    n = batch_size
+    seq = [0] * actors
+    done.put(("ready",))
+    while (msg := control.get())[0] == "go":
+        seconds = msg[1]
+        for p in pubs:
+            wait_matching(p, 10.0)
+        batches = nbytes = 0
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            a = batches % actors
+            walk = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0).astype(np.float32)
+            obs = rng.uniform(0.12, 3.5, (n, OBS_DIM)).astype(np.float32)
+            payload = TransitionBatch(
+                a, seq[a], seq[a] * n, 0, obs, rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+                rng.normal(size=n).astype(np.float32), obs, np.zeros(n, bool),
+                np.zeros(n, bool), pose=walk, ranges_m=obs[:, :N_RANGES]).encode()
+            pubs[a].put(payload)
+            seq[a] += 1
+            batches += 1
+            nbytes += len(payload)
+        done.put(("sent", batches, batches * n, nbytes))
+    router.close()
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _measure(cfg: RunConfig, path: str, seconds: float, control: mp.Queue,
+             done: mp.Queue) -> dict[str, float]:
+    from protocol.mcap_log.recorder import Recorder
+    from protocol.session import wait_for
+
+    rec = Recorder(cfg, path).start()
+    cpu0, t0 = _cpu_s(), time.monotonic()
+    control.put(("go", seconds))
+    _, batches, rows, payload_bytes = done.get(timeout=seconds + 60)
+    if not wait_for(lambda: rec.stats.received >= batches, 120.0):
+        raise RuntimeError(f"recorder received {rec.stats.received} of {batches} batches")
+    wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
+    t_close = time.monotonic()
+    stats = rec.stop()
+    close_s = time.monotonic() - t_close
+    w = stats.write
+    return {
+        "transition_messages_per_s": batches / wall,
+        "mcap_messages_per_s": w.total_messages / wall,
+        "rows_per_s": rows / wall,
+        "payload_MB_per_s": payload_bytes / wall / 1e6,
+        "file_MB_per_s": w.file_bytes / wall / 1e6,
+        "cpu_share": cpu / wall,
+        "cpu_s_per_million_rows": cpu / rows * 1e6,
+        "ratio_file_bytes_per_payload_byte": w.file_bytes / payload_bytes,
+        "close_s": close_s,
+        "seconds": wall,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=3.0, help="publishing time per mode")
+    ap.add_argument("--actors", type=int, default=4)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--chunk-size", type=int, default=RunConfig().recorder.chunk_size)
+    args = ap.parse_args()
+
+    from protocol.session import free_tcp_endpoint
+
+    ctx = mp.get_context("spawn")
+    endpoint = free_tcp_endpoint()
+    control, done = ctx.Queue(), ctx.Queue()
+    pub = ctx.Process(target=_publisher, args=(endpoint, args.actors, args.batch_size,
+                                               control, done))
+    pub.start()
+    results: dict[str, object] = {"actors": args.actors, "batch_size": args.batch_size,
+                                  "chunk_size": args.chunk_size, "cpu_count": os.cpu_count()}
+    try:
+        done.get(timeout=60)
+        modes = {"raw": {"foxglove": False}, "foxglove": {},
+                 "foxglove_all_rows": {"viz_hz": 0.0}}
+        with tempfile.TemporaryDirectory() as tmp:
+            for mode, settings in modes.items():
+                cfg = RunConfig()
+                cfg.run.name = RUN
+                cfg.zenoh.connect = [endpoint]
+                cfg.recorder.chunk_size = args.chunk_size
+                for k, v in settings.items():
+                    setattr(cfg.recorder, k, v)
+                results[mode] = _measure(cfg, os.path.join(tmp, f"{mode}.mcap"),
+                                         args.seconds, control, done)
+    finally:
+        control.put(("stop",))
+        pub.join(30)
+        if pub.is_alive():
+            pub.kill()
+    raw, fox = results["raw"], results["foxglove"]
+    results["ratio_foxglove_over_raw_rows_per_s"] = fox["rows_per_s"] / raw["rows_per_s"]
+    print(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
