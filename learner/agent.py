@@ -1,0 +1,143 @@
+"""The interface every learning algorithm offers, and the pieces SAC and DDPG share.
+
+An :class:`Agent` is updated from minibatches (``ReplayBuffer.sample_torch`` output),
+acts from numpy observations, exports its actor as a :class:`protocol.policy.ExportedPolicy`
+and round-trips through ``state_dict`` for checkpoints.
+
+Host syncs: ``update`` never calls ``.item()``; it returns detached 0-d tensors and adds
+them to a running sum on the device. :meth:`Agent.metrics` syncs once and returns the
+means since its previous call.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from learner.optim import FusedAdam
+from protocol.policy import ExportedPolicy
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"cpu"`` or ``"cuda"``; CUDA falls back to CPU (with a warning) when unavailable."""
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device {device!r} is not 'cpu' or 'cuda'")
+    if device == "cuda" and not torch.cuda.is_available():
+        warnings.warn("learner.device = cuda but CUDA is not available; using the CPU",
+                      RuntimeWarning, stacklevel=3)
+        return torch.device("cpu")
+    return torch.device(device)
+
+
+class Agent(ABC):
+    """Common interface of :class:`learner.sac.SAC` and :class:`learner.ddpg.DDPG`.
+
+    Subclasses set ``algo``, ``actor`` and the ``metric_names`` they record, and list
+    the networks / optimisers that make up their state in ``_nets`` / ``_optims``.
+    """
+
+    algo: str
+    metric_names: tuple[str, ...]
+    actor: nn.Module
+
+    def __init__(self, obs_dim: int, act_dim: int, device: str) -> None:
+        if obs_dim < 1 or act_dim < 1:
+            raise ValueError(f"obs_dim and act_dim must be positive, got {obs_dim}, {act_dim}")
+        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        self.device = resolve_device(device)
+        self.updates = 0
+        self._metric_sum = torch.zeros(len(self.metric_names), device=self.device)
+        self._metric_count = 0
+        self._nets: dict[str, nn.Module] = {}
+        self._optims: dict[str, FusedAdam] = {}
+
+    # -- the interface ------------------------------------------------------------------
+
+    @abstractmethod
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One gradient step on a minibatch (``obs, next_obs (B, obs_dim)``,
+        ``action (B, act_dim)``, ``reward (B,)``, ``terminated (B,)``); returns the step's
+        metrics as detached 0-d tensors (no host sync)."""
+
+    @abstractmethod
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Action(s) in ``[-1, 1]`` (float32, ``(act_dim,)`` or ``(B, act_dim)``)."""
+
+    @abstractmethod
+    def export_policy(self, config_hash: str = "", version: int | None = None) -> ExportedPolicy:
+        """The actor alone, as numpy weights (``version`` defaults to ``updates``)."""
+
+    def metrics(self) -> dict[str, float]:
+        """Means of the recorded metrics since the last call (one host sync); {} if none."""
+        if self._metric_count == 0:
+            return {}
+        means = (self._metric_sum / self._metric_count).tolist()
+        self._metric_sum.zero_()
+        self._metric_count = 0
+        return dict(zip(self.metric_names, means))
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks (incl. targets), optimisers and counters; tensors and plain types only."""
+        return {"algo": self.algo, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "updates": self.updates,
+                "nets": {k: m.state_dict() for k, m in self._nets.items()},
+                "optims": {k: o.state_dict() for k, o in self._optims.items()},
+                "extra": self._extra_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output (same algo, dims and network sizes)."""
+        for key, mine in (("algo", self.algo), ("obs_dim", self.obs_dim),
+                          ("act_dim", self.act_dim)):
+            if state[key] != mine:
+                raise ValueError(f"agent state has {key}={state[key]!r}, this agent "
+                                 f"{key}={mine!r}")
+        for k, m in self._nets.items():
+            m.load_state_dict(state["nets"][k])
+        for k, o in self._optims.items():
+            o.load_state_dict(state["optims"][k])
+        self._load_extra_state(state["extra"])
+        self.updates = int(state["updates"])
+
+    # -- helpers for subclasses ---------------------------------------------------------
+
+    def _extra_state(self) -> dict[str, Any]:
+        return {}
+
+    def _load_extra_state(self, state: dict[str, Any]) -> None:
+        pass
+
+    def _record(self, values: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+        stacked = torch.stack([v.detach().float() for v in values])
+        self._metric_sum += stacked
+        self._metric_count += 1
+        self.updates += 1
+        return dict(zip(self.metric_names, stacked.unbind()))
+
+    def _obs_tensor(self, obs: np.ndarray) -> tuple[torch.Tensor, bool]:
+        x = np.asarray(obs, dtype=np.float32)
+        single = x.ndim == 1
+        if x.shape[-1:] != (self.obs_dim,) or x.ndim > 2:
+            raise ValueError(f"obs: expected shape ({self.obs_dim},) or (B, {self.obs_dim}), "
+                             f"got {x.shape}")
+        t = torch.from_numpy(x[None] if single else x).to(self.device)
+        return t, single
+
+    @staticmethod
+    @torch.no_grad()
+    def _polyak(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
+        """``target <- (1 - tau) target + tau online`` for all tensors in one foreach op."""
+        torch._foreach_lerp_(target, online, tau)
+
+
+def frozen_copy(module: nn.Module) -> nn.Module:
+    """A target network: a deep copy with gradients off."""
+    target = copy.deepcopy(module)
+    for p in target.parameters():
+        p.requires_grad_(False)
+    return target
