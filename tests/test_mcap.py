@@ -459,3 +459,41 @@ def test_recorder_process_survives_kill(endpoint, tmp_path, sig):
     else:
         assert proc.returncode == 0 and reader.report.complete and got == first + later
         assert "zenav record" in stdout and f"zenav/{run}/transitions/0: 60" in stdout
+
+
+def test_run_recorder_child_ignores_ctrl_c_and_closes_on_sigterm(endpoint, tmp_path):
+    """``zenav up``'s recorder child: spawned, announces itself by liveliness, keeps
+    recording through SIGINT (the launcher stops the actors first) and closes the file
+    on SIGTERM."""
+    import multiprocessing as mp
+
+    from protocol.mcap_log import run_recorder
+
+
+    run = "upchild"
+    cfg = _cfg(endpoint, f"run.name={run}", "recorder.flush_interval_s=0.1")
+    out = tmp_path / "run.mcap"
+    child = mp.get_context("spawn").Process(target=run_recorder, args=(cfg.to_toml(), str(out)))
+    child.start()
+    session = open_session(cfg, "launcher")
+    joined: list[str] = []
+    watcher = session.liveliness().declare_subscriber(
+        Keys(run).alive_all("recorder"), lambda s: joined.append(str(s.key_expr)), history=True)
+    rng = np.random.default_rng(3)
+    try:
+        assert wait_for(lambda: joined == [f"zenav/{run}/alive/recorder/{child.pid}"], 30.0)
+        first = _publish(session, Keys(run), rng, range(0, 20))
+        os.kill(child.pid, signal.SIGINT)
+        time.sleep(0.2)
+        later = _publish(session, Keys(run), rng, range(20, 40))
+        assert wait_for(lambda: len(_recovered(out)[0]) == 40, 10.0, poll_s=0.05)
+        os.kill(child.pid, signal.SIGTERM)
+        child.join(20)
+    finally:
+        if child.is_alive():
+            child.kill()
+        watcher.undeclare()
+        session.close()
+    assert child.exitcode == 0
+    got, reader = _recovered(out)
+    assert reader.report.complete and got == first + later

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import signal
 import threading
@@ -43,7 +44,7 @@ from typing import Any
 import zenoh
 
 from protocol.codec import ProtocolError
-from protocol.config import RunConfig
+from protocol.config import RunConfig, config_from_toml
 from protocol.keys import Keys
 from protocol.mcap_log import foxglove as fg
 from protocol.mcap_log.schemas import (
@@ -51,7 +52,7 @@ from protocol.mcap_log.schemas import (
 )
 from protocol.mcap_log.writer import LogWriter, WriteStats
 from protocol.messages import DepthRequest, EpisodeStats, Message, Metrics, TransitionBatch, decode
-from protocol.session import declare_publisher, open_session
+from protocol.session import declare_alive, declare_publisher, open_session
 
 log = logging.getLogger(__name__)
 
@@ -281,34 +282,53 @@ class Recorder:
 def record_until_stopped(cfg: RunConfig, out_path: str | Path, listen: list[str] | None = None,
                          duration_s: float | None = None,
                          progress: Callable[[float, RecordStats], None] | None = None,
-                         progress_every_s: float = 10.0) -> RecordStats:
-    """Record in this process until SIGTERM / SIGINT (or ``duration_s`` seconds), then
-    close the file cleanly. The entry point of ``zenav record`` and of a recorder child
-    process (``spawn`` it with a picklable RunConfig; stop it with SIGTERM).
+                         progress_every_s: float = 10.0,
+                         stop_signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT)
+                         ) -> RecordStats:
+    """Record in this process until one of ``stop_signals`` arrives (or ``duration_s``
+    seconds pass), then close the file cleanly: the loop of ``zenav record`` and of
+    :func:`run_recorder`. Once subscribed, the recorder holds the liveliness token
+    ``alive/recorder/<pid>``, so a launcher can wait for it before starting actors.
 
     ``listen``: endpoints of the recorder's own session; ``progress(elapsed_s, stats)``
     is called every ``progress_every_s`` seconds."""
     stop = threading.Event()
     handler = lambda *_: stop.set()  # noqa: E731
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    previous = {sig: signal.signal(sig, handler) for sig in stop_signals}
     session = open_session(cfg, "recorder", listen)
-    recorder = Recorder(cfg, out_path, session=session).start()
-    t0 = time.monotonic()
-    next_progress = t0 + progress_every_s
     try:
-        while not stop.wait(0.1):
-            now = time.monotonic()
-            if duration_s is not None and now - t0 >= duration_s:
-                break
-            if progress is not None and now >= next_progress:
-                next_progress = now + progress_every_s
-                progress(now - t0, recorder.stats)
+        recorder = Recorder(cfg, out_path, session=session).start()
+        token = declare_alive(session, recorder.keys, "recorder", os.getpid())
+        try:
+            t0 = time.monotonic()
+            next_progress = t0 + progress_every_s
+            while not stop.wait(0.1):
+                now = time.monotonic()
+                if duration_s is not None and now - t0 >= duration_s:
+                    break
+                if progress is not None and now >= next_progress:
+                    next_progress = now + progress_every_s
+                    progress(now - t0, recorder.stats)
+        finally:
+            token.undeclare()
+            stats = recorder.stop()
     finally:
-        stats = recorder.stop()
         session.close()
         for sig, h in previous.items():
             signal.signal(sig, h)
     return stats
+
+
+def run_recorder(config_toml: str, out_path: str) -> None:
+    """Child-process entry of ``zenav up`` (``spawn`` target): record the run described
+    by ``config_toml`` to ``out_path`` until SIGTERM. SIGINT is ignored: on Ctrl-C the
+    launcher stops the actors first and the recorder last, so it keeps their final
+    batches."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cfg = config_from_toml(config_toml, "zenav up recorder config")
+    stats = record_until_stopped(cfg, out_path, stop_signals=(signal.SIGTERM,))
+    log.info("recorder: %s: %d messages, %d bytes", out_path, stats.total_messages,
+             stats.write.file_bytes)
 
 
 def _zenoh_time_ns(sample: zenoh.Sample) -> int | None:
