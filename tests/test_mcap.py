@@ -113,7 +113,8 @@ def recording(endpoint, tmp_path_factory):
                         if seq % 2 else "timeout", seq // 10, seq * ROWS, 0.5).encode())
             if seq % (BATCHES // METRICS) == 0:
                 put(mpub, keys.metrics("learner"), Metrics("learner", {
-                    "updates": seq * 50, "alpha": 0.2 * 0.9 ** seq, "critic_loss": 10.0 / (1 + seq),
+                    "updates": seq * 50, "alpha": 0.2 * 0.9 ** seq,
+                    "critic_loss": 10.0 / (1 + seq),
                     "actor_loss": -1.0 - seq / 10, "buffer_size": seq * ROWS * ACTORS,
                     "updates_per_s": 400.0, "algo": "sac"}).encode())
             if seq % (BATCHES // FRAMES) == 0:
@@ -190,7 +191,8 @@ def test_raw_messages_validate_against_their_embedded_schema(recording):
 
 def test_foxglove_channels_follow_the_official_schemas(recording):
     path, cfg, published = recording
-    official = {s["title"]: s for s in (json.loads(p.read_text()) for p in FOXGLOVE.glob("*.json"))}
+    official = {s["title"]: s
+                for s in (json.loads(p.read_text()) for p in FOXGLOVE.glob("*.json"))}
     validators: dict[str, jsonschema.Draft202012Validator] = {}
     counts: dict[str, int] = {}
     first: dict[str, dict] = {}
@@ -234,7 +236,8 @@ def test_foxglove_channels_follow_the_official_schemas(recording):
 
 def test_scan_geometry_follows_the_sensor_config():
     laser = load_config(None, ["env.fov_deg=270"]).env
-    assert ScanGeometry.from_env(laser) == pytest.approx(ScanGeometry(-3 * np.pi / 4, 3 * np.pi / 4))
+    g = ScanGeometry.from_env(laser)
+    assert (g.start_angle, g.end_angle) == pytest.approx((-3 * np.pi / 4, 3 * np.pi / 4))
     full = load_config(None, ["env.fov_deg=360", "env.n_beams=4"]).env
     assert ScanGeometry.from_env(full) == ScanGeometry(-np.pi, np.pi / 2)
     cam = load_config(None, ["env.obs=camera"]).env
@@ -264,7 +267,8 @@ def test_replay_delivers_the_same_transitions_to_a_fresh_learner(recording, endp
 
 def test_replay_paces_and_filters(recording):
     path, cfg, published = recording
-    times = [m.log_time_ns for m in LogReader(path).messages(lambda t: t.endswith("/transitions/1"))]
+    times = [m.log_time_ns
+             for m in LogReader(path).messages(lambda t: t.endswith("/transitions/1"))]
     span_s = (times[-1] - times[0]) / 1e9
     report = replay(path, cfg, rate=4.0, topics=["transitions/1"])
     assert report.published == {f"zenav/{RUN}/transitions/1": len(times)}
@@ -473,12 +477,14 @@ def test_run_recorder_child_ignores_ctrl_c_and_closes_on_sigterm(endpoint, tmp_p
     run = "upchild"
     cfg = _cfg(endpoint, f"run.name={run}", "recorder.flush_interval_s=0.1")
     out = tmp_path / "run.mcap"
-    child = mp.get_context("spawn").Process(target=run_recorder, args=(cfg.to_toml(), str(out)))
+    child = mp.get_context("spawn").Process(target=run_recorder,
+                                            args=(cfg.to_toml(), str(out)))
     child.start()
     session = open_session(cfg, "launcher")
     joined: list[str] = []
     watcher = session.liveliness().declare_subscriber(
-        Keys(run).alive_all("recorder"), lambda s: joined.append(str(s.key_expr)), history=True)
+        Keys(run).alive_all("recorder"), lambda s: joined.append(str(s.key_expr)),
+        history=True)
     rng = np.random.default_rng(3)
     try:
         assert wait_for(lambda: joined == [f"zenav/{run}/alive/recorder/{child.pid}"], 30.0)

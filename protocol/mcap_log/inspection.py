@@ -194,7 +194,8 @@ def format_text(ins: Inspection) -> str:
     lines.append(f"time: {ins.duration_s:.1f} s ({ins.start_ns} .. {ins.end_ns} ns); "
                  f"{_fmt_bytes(r.file_bytes)}; {ins.invalid} invalid payloads")
     width = max((len(t) for t in ins.topics), default=5)
-    lines.append(f"\n{'topic':<{width}}  {'messages':>9}  {'bytes':>10}  {'rate/s':>8}  schema")
+    lines.append(f"\n{'topic':<{width}}  {'messages':>9}  {'bytes':>10}  {'rate/s':>8}  "
+                 f"schema")
     for t, s in sorted(ins.topics.items()):
         lines.append(f"{t:<{width}}  {s.messages:>9}  {_fmt_bytes(s.bytes):>10}  "
                      f"{s.rate_hz:>8.1f}  {s.schema}")

@@ -51,7 +51,8 @@ class Curves:
     @property
     def t0(self) -> int:
         firsts = [a[0] for a in (self.ep_time, self.step_time) if len(a)]
-        firsts += [int(t.min()) for c in self.metrics.values() for t, _ in c.values() if len(t)]
+        firsts += [int(t.min()) for comp in self.metrics.values() for t, _ in comp.values()
+                   if len(t)]
         return min(firsts) if firsts else 0
 
     @property
@@ -91,7 +92,7 @@ def load_curves(path: str | Path) -> Curves:
         elif isinstance(msg, Metrics):
             comp = metrics.setdefault(msg.component, {})
             for k, v in msg.values.items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
                     comp.setdefault(k, []).append((m.log_time_ns, float(v)))
     c = Curves(reader.report)
     if episodes:

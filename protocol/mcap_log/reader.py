@@ -140,7 +140,10 @@ class ReadReport:
 
 
 class LogReader:
-    """Front-to-back reader of one MCAP file (see the module doc); single pass."""
+    """Front-to-back reader of one MCAP file (see the module doc); single pass.
+
+    After iterating: :attr:`report` (how much was readable), :attr:`channels` (id ->
+    ChannelInfo), :attr:`metadata` (name -> dict, e.g. ``zenav``: run name and config)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -149,6 +152,7 @@ class LogReader:
         self.report = ReadReport(str(self.path), self.path.stat().st_size)
         self.channels: dict[int, ChannelInfo] = {}
         self.metadata: dict[str, dict[str, str]] = {}
+        self.invalid_transitions = 0
         self._schemas: dict[int, Schema] = {}
 
     def messages(self, topic_filter: Callable[[str], bool] | None = None
@@ -274,12 +278,12 @@ class LogReader:
 
     def transitions(self) -> Iterator[TransitionBatch]:
         """Every valid TransitionBatch in the file, in file order (invalid payloads and
-        damaged parts are skipped; see :attr:`report`)."""
+        damaged parts are skipped: see :attr:`report` and :attr:`invalid_transitions`)."""
         for m in self.messages(_is_transitions_topic):
             try:
                 yield decode_transitions(m.data)
             except ProtocolError:
-                continue
+                self.invalid_transitions += 1
 
 
 def _is_transitions_topic(topic: str) -> bool:

@@ -11,8 +11,8 @@ pushes back on the publishers: nothing is dropped). Per sample:
 - with ``recorder.foxglove`` Foxglove JSON channels are derived (see
   :mod:`protocol.mcap_log.foxglove`): ``/actor<id>/pose`` / ``tf`` / ``scan`` from the
   ``pose`` / ``ranges_m`` columns of each TransitionBatch (at most ``viz_hz`` rows per
-  second per actor; log time = the row's estimated wall time), ``/actor<id>/camera`` from camera
-  frames, ``/episodes`` and ``/metrics/<component>``.
+  second per actor; log time = the row's estimated wall time), ``/actor<id>/camera``
+  from camera frames, ``/episodes`` and ``/metrics/<component>``.
 
 Camera frames: the depth service is queried (``depth/infer``), and a subscriber never
 sees queries, so an actor that wants its camera recorded puts a DepthRequest on
@@ -51,7 +51,9 @@ from protocol.mcap_log.schemas import (
     EPISODE_JSON_SCHEMA, METRICS_JSON_SCHEMA, json_schema, message_schemas,
 )
 from protocol.mcap_log.writer import LogWriter, WriteStats
-from protocol.messages import DepthRequest, EpisodeStats, Message, Metrics, TransitionBatch, decode
+from protocol.messages import (
+    DepthRequest, EpisodeStats, Message, Metrics, TransitionBatch, decode,
+)
 from protocol.session import declare_alive, declare_publisher, open_session
 
 log = logging.getLogger(__name__)
@@ -101,7 +103,7 @@ def message_time_ns(msg: Message) -> int | None:
 class RecordStats:
     """Counts of a recording: ``write`` (messages / bytes per channel, file size),
     ``received`` samples, ``invalid`` payloads that failed to decode (recorded raw
-    anyway), ``errors`` Foxglove conversions that failed."""
+    anyway), ``errors`` samples that raised while being recorded (logged, skipped)."""
 
     write: WriteStats = field(default_factory=WriteStats)
     received: int = 0
@@ -233,9 +235,9 @@ class Recorder:
             self._json(writer, f"/metrics/{msg.component}", METRICS_JSON_SCHEMA["title"],
                        fg.metrics_json(msg), msg.time_ns)
         elif isinstance(msg, DepthRequest) and kind == "camera":
+            image = fg.compressed_image(msg.sent_time_ns, msg, self.cfg.recorder.image_format)
             self._json(writer, fg.topic(msg.actor_id, "camera"), "foxglove.CompressedImage",
-                       fg.compressed_image(msg.sent_time_ns, msg, self.cfg.recorder.image_format),
-                       msg.sent_time_ns)
+                       image, msg.sent_time_ns)
 
     def _viz_rows(self, actor_id: int, times: list[int]) -> list[int]:
         """Rows to draw: at most ``viz_hz`` per actor by row time (every row when it is

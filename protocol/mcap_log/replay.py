@@ -35,12 +35,14 @@ _PUBLISHER_KIND = {"transitions": "transitions", "episodes": "episodes", "weight
 class ReplayReport:
     """What a replay did: ``read`` (how much of the file was readable), ``published``
     messages per output key, ``filtered`` raw messages left out by the topic filter,
-    ``elapsed_s`` wall time (s)."""
+    ``elapsed_s`` wall time (s), ``subscriber_matched`` whether a transitions subscriber
+    matched within the wait (None when not waited)."""
 
     read: ReadReport
     published: dict[str, int] = field(default_factory=dict)
     filtered: int = 0
     elapsed_s: float = 0.0
+    subscriber_matched: bool | None = None
 
     @property
     def total_published(self) -> int:
@@ -83,6 +85,7 @@ class _Publishers:
         self._session = session
         self._wait_s = wait_s
         self._by_key: dict[str, zenoh.Publisher] = {}
+        self.matched: bool | None = None
 
     def get(self, key: str) -> zenoh.Publisher:
         pub = self._by_key.get(key)
@@ -91,7 +94,7 @@ class _Publishers:
             kind, _ = key_kind(Keys(run), key)
             pub = declare_publisher(self._session, key, _PUBLISHER_KIND.get(kind, "metrics"))
             if self._wait_s > 0 and kind == "transitions":
-                wait_matching(pub, self._wait_s)  # the learner may still be starting
+                self.matched = wait_matching(pub, self._wait_s)  # a learner may be starting
                 self._wait_s = 0.0
             self._by_key[key] = pub
         return pub
@@ -153,6 +156,7 @@ def replay(path: str | Path, cfg: RunConfig, rate: float | None = 1.0,
             report.published[key] = report.published.get(key, 0) + 1
     finally:
         report.elapsed_s = time.monotonic() - t_start
+        report.subscriber_matched = publishers.matched
         publishers.close()
         if own:
             session.close()

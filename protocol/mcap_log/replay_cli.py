@@ -51,6 +51,9 @@ def run(args: argparse.Namespace) -> int:
         session.close()
         signal.signal(signal.SIGTERM, previous)
     print(report.read.describe())
+    if report.subscriber_matched is False:
+        print(f"zenav replay: warning: no transitions subscriber matched within {args.wait} s;"
+              f" transitions published before one appeared reached nobody")
     print(f"zenav replay: published {report.total_published} messages on "
           f"{len(report.published)} keys in {report.elapsed_s:.2f} s "
           f"({report.messages_per_s:.0f} msg/s); {report.filtered} left out by --topic")
