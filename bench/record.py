@@ -13,6 +13,11 @@ Modes, each with a fresh file: ``raw`` (recorder.foxglove off: raw channels only
 actor) and ``foxglove_all_rows`` (viz_hz = 0: three JSON messages per env step, the
 worst case). ``--chunk-size`` compares chunking: the file / payload byte ratio.
 
+Crash-loss window (defaults: 256 KiB chunks, a chunk closed at least every
+recorder.flush_interval_s = 1 s): batches published at a fixed rate while the file is
+polled on disk; the lag of what is readable behind what was sent is what a SIGKILL of
+the recorder would lose.
+
 Not yet measured here: the issue's ``zenav up`` comparison (env steps/s with recording
 on vs off); it needs ``zenav up``. ``cpu_s_per_million_rows`` gives the cost to weigh
 against a run's env steps/s meanwhile. Prints one JSON object.
@@ -43,8 +48,9 @@ OBS_DIM, N_RANGES = 14, 10  # the paper's state; 10 laser beams
 
 def _publisher(endpoint: str, actors: int, batch_size: int, control: mp.Queue,
                done: mp.Queue) -> None:
-    """Router + publishers. On ("go", seconds): put batches round-robin over the actors'
-    keys for that long, then report ("sent", batches, rows, payload bytes)."""
+    """Router + publishers. On ("go", seconds, rate): put batches round-robin over the
+    actors' keys for that long, as fast as possible (rate None) or ``rate`` batches/s,
+    then report ("sent", batches, rows, payload bytes)."""
     from protocol.keys import Keys
     from protocol.messages import TransitionBatch
     from protocol.session import start_router, transitions_publisher, wait_matching
@@ -57,12 +63,15 @@ def _publisher(endpoint: str, actors: int, batch_size: int, control: mp.Queue,
     seq = [0] * actors
     done.put(("ready",))
     while (msg := control.get())[0] == "go":
-        seconds = msg[1]
+        _, seconds, rate = msg
         for p in pubs:
             wait_matching(p, 10.0)
         batches = nbytes = 0
-        t_end = time.monotonic() + seconds
+        t0 = time.monotonic()
+        t_end = t0 + seconds
         while time.monotonic() < t_end:
+            if rate is not None:  # paced: batch k leaves at t0 + k / rate
+                time.sleep(max(t0 + batches / rate - time.monotonic(), 0.0))
             a = batches % actors
             walk = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0).astype(np.float32)
             obs = rng.uniform(0.12, 3.5, (n, OBS_DIM)).astype(np.float32)
@@ -78,6 +87,16 @@ def _publisher(endpoint: str, actors: int, batch_size: int, control: mp.Queue,
     router.close()
 
 
+def _config(endpoint: str, chunk_size: int, recorder: dict[str, object]) -> RunConfig:
+    cfg = RunConfig()
+    cfg.run.name = RUN
+    cfg.zenoh.connect = [endpoint]
+    cfg.recorder.chunk_size = chunk_size
+    for k, v in recorder.items():
+        setattr(cfg.recorder, k, v)
+    return cfg
+
+
 def _cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -90,7 +109,7 @@ def _measure(cfg: RunConfig, path: str, seconds: float, control: mp.Queue,
 
     rec = Recorder(cfg, path).start()
     cpu0, t0 = _cpu_s(), time.monotonic()
-    control.put(("go", seconds))
+    control.put(("go", seconds, None))
     _, batches, rows, payload_bytes = done.get(timeout=seconds + 60)
     if not wait_for(lambda: rec.stats.received >= batches, 120.0):
         raise RuntimeError(f"recorder received {rec.stats.received} of {batches} batches")
@@ -107,10 +126,34 @@ def _measure(cfg: RunConfig, path: str, seconds: float, control: mp.Queue,
         "file_MB_per_s": w.file_bytes / wall / 1e6,
         "cpu_share": cpu / wall,
         "cpu_s_per_million_rows": cpu / rows * 1e6,
-        "ratio_file_bytes_per_payload_byte": w.file_bytes / payload_bytes,
+        "file_bytes_per_payload_byte": w.file_bytes / payload_bytes,
         "close_s": close_s,
         "seconds": wall,
     }
+
+
+def _loss_window(cfg: RunConfig, path: str, seconds: float, rate: float, batch_size: int,
+                 control: mp.Queue, done: mp.Queue) -> dict[str, float]:
+    """How long a batch lives only in the recorder's memory (what a SIGKILL would lose):
+    publish ``rate`` batches/s while polling the file on disk; at each poll the lag is
+    now minus the send time of the newest batch already readable from the file."""
+    from protocol.mcap_log.reader import LogReader
+    from protocol.mcap_log.recorder import Recorder
+
+    rec = Recorder(cfg, path).start()
+    lags = []
+    control.put(("go", seconds, rate))
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(0.02)
+        on_disk = sum(1 for _ in LogReader(path).messages(lambda t: "/transitions/" in t))
+        expected = min((time.monotonic() - t0) * rate, seconds * rate)
+        lags.append((expected - on_disk) / rate)
+    done.get(timeout=60)
+    rec.stop()
+    steady = lags[len(lags) // 4:]  # after the first chunk boundaries
+    return {"batches_per_s": rate, "rows_per_s": rate * batch_size,
+            "max_s": max(steady), "mean_s": sum(steady) / len(steady)}
 
 
 def main() -> None:
@@ -137,21 +180,19 @@ def main() -> None:
                  "foxglove_all_rows": {"viz_hz": 0.0}}
         with tempfile.TemporaryDirectory() as tmp:
             for mode, settings in modes.items():
-                cfg = RunConfig()
-                cfg.run.name = RUN
-                cfg.zenoh.connect = [endpoint]
-                cfg.recorder.chunk_size = args.chunk_size
-                for k, v in settings.items():
-                    setattr(cfg.recorder, k, v)
+                cfg = _config(endpoint, args.chunk_size, settings)
                 results[mode] = _measure(cfg, os.path.join(tmp, f"{mode}.mcap"),
                                          args.seconds, control, done)
+            for rate in (100.0, 10.0):  # a fast laser run; a slow camera run
+                cfg = _config(endpoint, args.chunk_size, {})
+                results[f"loss_window_at_{rate:g}_batches_per_s"] = _loss_window(
+                    cfg, os.path.join(tmp, f"loss{rate:g}.mcap"), args.seconds, rate,
+                    args.batch_size, control, done)
     finally:
         control.put(("stop",))
         pub.join(30)
         if pub.is_alive():
             pub.kill()
-    raw, fox = results["raw"], results["foxglove"]
-    results["ratio_foxglove_over_raw_rows_per_s"] = fox["rows_per_s"] / raw["rows_per_s"]
     print(json.dumps(results, indent=1))
 
 
