@@ -51,7 +51,11 @@ _ORIGIN = {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
 @dataclass(frozen=True)
 class ScanGeometry:
     """Bearing of the first and last range of a scan (rad, counter-clockwise from the
-    robot's x axis). zenav orders beams right to left, so ``start_angle < end_angle``."""
+    robot's x axis). zenav orders beams right to left, so ``start_angle < end_angle``.
+
+    Foxglove spaces a scan's ranges evenly between the two; the pseudo-laser beams of a
+    camera are even in image columns, not in angle, so inner beams are drawn up to a few
+    degrees off (about 3 deg at 80 deg HFOV), which is fine for viewing."""
 
     start_angle: float
     end_angle: float
