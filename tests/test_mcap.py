@@ -294,7 +294,7 @@ def test_load_transitions_returns_every_batch(recording):
 
 
 def test_inspect_accounts_for_actors_and_gaps(recording, capsys):
-    path, _, _ = recording
+    path, _, published = recording
     ins = inspect_log(path)
     assert ins.read.complete and ins.read.has_summary and ins.summary_matches
     assert ins.invalid == 1
@@ -305,6 +305,8 @@ def test_inspect_accounts_for_actors_and_gaps(recording, capsys):
         BATCHES - 1, 1, [(5, 5)], ROWS)
     assert a0.episodes == EPISODES and sum(a0.outcomes.values()) == EPISODES
     assert ins.metrics["learner"]["algo"] == "sac"
+    assert int(ins.recorder["received"]) == sum(map(len, published.values()))
+    assert float(ins.recorder["process_cpu_s"]) > 0
     text = format_text(ins)
     assert "complete" in text and "gaps (seq): 5" in text
     from protocol.mcap_log import inspect_cli

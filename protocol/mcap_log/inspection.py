@@ -17,6 +17,7 @@ from typing import Any
 
 from protocol.codec import ProtocolError
 from protocol.mcap_log.reader import LogReader, ReadReport
+from protocol.mcap_log.writer import RECORDER_METADATA
 from protocol.messages import EpisodeStats, Metrics, TransitionBatch, decode
 
 MAX_GAPS_LISTED = 10
@@ -72,7 +73,8 @@ class ActorStats:
 
 @dataclass
 class Inspection:
-    """Everything :func:`inspect_log` found; ``read`` says how complete the file is."""
+    """Everything :func:`inspect_log` found; ``read`` says how complete the file is,
+    ``recorder`` the recorder's own account written at close (absent after a crash)."""
 
     read: ReadReport
     topics: dict[str, TopicStats]
@@ -81,6 +83,7 @@ class Inspection:
     start_ns: int | None
     end_ns: int | None
     metrics: dict[str, dict[str, Any]]
+    recorder: dict[str, str] = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -107,7 +110,7 @@ class Inspection:
                        for t, s in self.topics.items()},
             "actors": {str(a): dataclasses.asdict(s) | {"mean_return": s.mean_return}
                        for a, s in self.actors.items()},
-            "metrics": self.metrics,
+            "metrics": self.metrics, "recorder": self.recorder,
         }
 
 
@@ -156,7 +159,7 @@ def inspect_log(path: str | Path) -> Inspection:
     for aid, counter in seqs.items():
         _account(actors[aid], counter, spans[aid])
     return Inspection(reader.report, topics, dict(sorted(actors.items())), invalid, start,
-                      end, metrics)
+                      end, metrics, reader.metadata.get(RECORDER_METADATA, {}))
 
 
 def _account(a: ActorStats, counter: Counter[int], spans: list[tuple[int, int]]) -> None:
@@ -213,8 +216,12 @@ def format_text(ins: Inspection) -> str:
             if a.gaps:
                 lines.append(f"       gaps (seq): " + ", ".join(
                     f"{lo}" if lo == hi else f"{lo}-{hi}" for lo, hi in a.gaps))
+    if ins.metrics:
+        lines.append("")
     for comp, values in sorted(ins.metrics.items()):
         shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                          for k, v in list(values.items())[:12])
-        lines.append(f"\nlast metrics/{comp}: {shown}")
+                          for k, v in list(values.items())[:16])
+        lines.append(f"last metrics/{comp}: {shown}")
+    if ins.recorder:
+        lines.append("\nrecorder: " + ", ".join(f"{k}={v}" for k, v in ins.recorder.items()))
     return "\n".join(lines)

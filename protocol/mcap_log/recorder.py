@@ -50,7 +50,7 @@ from protocol.mcap_log import foxglove as fg
 from protocol.mcap_log.schemas import (
     EPISODE_JSON_SCHEMA, METRICS_JSON_SCHEMA, json_schema, message_schemas,
 )
-from protocol.mcap_log.writer import LogWriter, WriteStats
+from protocol.mcap_log.writer import RECORDER_METADATA, LogWriter, WriteStats
 from protocol.messages import (
     DepthRequest, EpisodeStats, Message, Metrics, TransitionBatch, decode,
 )
@@ -149,6 +149,7 @@ class Recorder:
                                  metadata={"run": self.cfg.run.name,
                                            "config_toml": self.cfg.to_toml()})
         self.stats.write = self._writer.stats
+        self._t_start, self._cpu_start = time.monotonic(), time.process_time()
         if self._session is None:
             self._session = open_session(self.cfg, "recorder")
         self._subscriber = self._session.declare_subscriber(
@@ -158,8 +159,10 @@ class Recorder:
         return self
 
     def stop(self) -> RecordStats:
-        """Stop after writing what has arrived, write the summary, close the file (and the
-        session if this recorder opened it). Idempotent."""
+        """Stop after writing what has arrived, write the recorder's own account (Metadata
+        ``zenav.recorder``: counts, wall and CPU seconds of this process, all threads),
+        the summary and the footer; close the file (and the session if this recorder
+        opened it). Idempotent."""
         if self._thread is not None:
             self._stop.set()
             self._thread.join()
@@ -167,7 +170,12 @@ class Recorder:
         if self._subscriber is not None:
             self._subscriber.undeclare()
             self._subscriber = None
-        if self._writer is not None:
+        if self._writer is not None and not self._writer.closed:
+            s = self.stats
+            self._writer.add_metadata(RECORDER_METADATA, {
+                "received": str(s.received), "invalid": str(s.invalid),
+                "errors": str(s.errors), "wall_s": f"{time.monotonic() - self._t_start:.3f}",
+                "process_cpu_s": f"{time.process_time() - self._cpu_start:.3f}"})
             self._writer.close()
         if self._own_session and self._session is not None:
             self._session.close()

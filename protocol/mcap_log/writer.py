@@ -20,6 +20,8 @@ from mcap.writer import CompressionType, Writer
 
 CHANNEL_METADATA = "zenav.channel"
 """Name of the Metadata record that repeats each Channel record outside the chunks."""
+RECORDER_METADATA = "zenav.recorder"
+"""Name of the Metadata record with the recorder's counts and CPU time, written at close."""
 
 LIBRARY = "zenav recorder (mcap python)"
 
@@ -107,6 +109,10 @@ class LogWriter:
         if self._oldest_unflushed is None:
             self._oldest_unflushed = time.monotonic()
         self.maybe_flush()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A top-level Metadata record ``name`` (string keys and values)."""
+        self._writer.add_metadata(name, data)
 
     def maybe_flush(self) -> None:
         """Close the open chunk and flush the file once its oldest message has waited
