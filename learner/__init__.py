@@ -4,3 +4,25 @@ The core is usable alone: build an agent with :func:`learner.make_agent`, feed i
 minibatches from :class:`learner.replay.ReplayBuffer`, export its actor with
 ``agent.export_policy()``. ``learner.train_local`` runs env + learner in one process.
 """
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from learner.agent import Agent
+    from protocol.config import RunConfig
+
+
+def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | None = None) -> Agent:
+    """The agent ``cfg.learner.algo`` names, built from its config section, on
+    ``device`` (default ``cfg.learner.device``)."""
+    from learner.ddpg import DDPG
+    from learner.sac import SAC
+
+    device = device or cfg.learner.device
+    if cfg.learner.algo == "sac":
+        return SAC(obs_dim, act_dim, cfg.sac, device)
+    if cfg.learner.algo == "ddpg":
+        return DDPG(obs_dim, act_dim, cfg.ddpg, device)
+    raise ValueError(f"learner.algo {cfg.learner.algo!r} is not 'sac' or 'ddpg'")

@@ -45,6 +45,7 @@ class Agent(ABC):
     algo: str
     metric_names: tuple[str, ...]
     actor: nn.Module
+    cfg: Any  # the algorithm's config section (SACSection / DDPGSection)
 
     def __init__(self, obs_dim: int, act_dim: int, device: str) -> None:
         if obs_dim < 1 or act_dim < 1:
@@ -72,6 +73,14 @@ class Agent(ABC):
     @abstractmethod
     def export_policy(self, config_hash: str = "", version: int | None = None) -> ExportedPolicy:
         """The actor alone, as numpy weights (``version`` defaults to ``updates``)."""
+
+    def reset_noise(self) -> None:
+        """Restart stateful exploration noise (an episode start); a no-op by default."""
+
+    def spec(self) -> dict[str, Any]:
+        """What a checkpoint or exported policy must match: algo, dims, network shape."""
+        return {"algo": self.algo, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "hidden": list(self.cfg.hidden), "activation": self.cfg.activation}
 
     def metrics(self) -> dict[str, float]:
         """Means of the recorded metrics since the last call (one host sync); {} if none."""

@@ -95,15 +95,17 @@ class ReplayBuffer:
         for name, value in arrays.items():
             if not isinstance(value, np.ndarray):
                 raise ReplayError(f"{name}: expected a numpy array, got {type(value).__name__}")
-        n = reward.shape[0] if reward.ndim == 1 else -1
-        expected = {"obs": (n, self.obs_dim), "action": (n, self.act_dim), "reward": (n,),
+        n = reward.shape[0] if reward.ndim == 1 else -1  # reward defines N: check it first
+        expected = {"reward": (n,), "obs": (n, self.obs_dim), "action": (n, self.act_dim),
                     "next_obs": (n, self.obs_dim), "terminated": (n,)}
-        for name, value in arrays.items():
+        for name in expected:
+            value = arrays[name]
             dtype = np.bool_ if name == "terminated" else np.float32
             if value.dtype != dtype or value.shape != expected[name] or n < 0:
-                shape = tuple("N" if d == -1 else d for d in expected[name])
-                raise ReplayError(f"{name}: expected {np.dtype(dtype).name} shape "
-                                  f"{shape} (N = len(reward)), got {value.dtype} {value.shape}")
+                dims = ["N" if d == -1 else str(d) for d in expected[name]]
+                shape = f"({dims[0]},)" if len(dims) == 1 else f"({', '.join(dims)})"
+                raise ReplayError(f"{name}: expected {np.dtype(dtype).name} shape {shape} "
+                                  f"(N = len(reward)), got {value.dtype} {value.shape}")
         for name in _FLOAT_FIELDS:
             if not np.isfinite(arrays[name]).all():
                 bad = int(np.flatnonzero(~np.isfinite(arrays[name]).reshape(n, -1).all(1))[0])

@@ -73,7 +73,7 @@ class SAC(Agent):
 
     @property
     def alpha(self) -> float:
-        return float(self.log_alpha.exp())
+        return float(self.log_alpha.detach().exp())
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         obs, action, reward = batch["obs"], batch["action"], batch["reward"]

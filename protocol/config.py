@@ -110,6 +110,7 @@ class LearnerSection:
     broadcast_every: int = _f(200, "broadcast weights every K updates", min=1)
     checkpoint_every_s: float = _f(120.0, "periodic checkpoint interval", min=1.0)
     save_replay: bool = _f(True, "store the replay buffer in checkpoints")
+    keep_checkpoints: int = _f(3, "periodic checkpoints kept in RUN_DIR/checkpoints", min=1)
     warm_start: str = _f("", "MCAP file whose transitions fill the buffer first")
 
 
