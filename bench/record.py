@@ -18,11 +18,14 @@ recorder.flush_interval_s = 1 s): batches published at a fixed rate while the fi
 polled on disk; the lag of what is readable behind what was sent is what a SIGKILL of
 the recorder would lose.
 
-Not yet measured here: the issue's ``zenav up`` comparison (env steps/s with recording
-on vs off); it needs ``zenav up``. ``cpu_s_per_million_rows`` gives the cost to weigh
-against a run's env steps/s meanwhile. Prints one JSON object.
+The issue's target, with ``zenav up`` (``--up-steps``, 0 skips): the same run (4
+laser actors, ``--up-steps`` env steps) with recording on and off, alternated
+``--up-repeats`` times; ``ratio_env_steps_per_s_recording_over_off`` compares the best
+env steps/s of each (summary.json; target >= 0.9: recording costs < 10%). For the
+recorded runs: the recorder's messages/s, MB/s and CPU share from its own account in
+the file (Metadata ``zenav.recorder``). Prints one JSON object.
 
-    python bench/record.py [--seconds 3] [--actors 4] [--batch-size 64]
+    python bench/record.py [--seconds 3] [--actors 4] [--batch-size 64] [--up-steps 6000]
 """
 
 from __future__ import annotations
@@ -156,12 +159,65 @@ def _loss_window(cfg: RunConfig, path: str, seconds: float, rate: float, batch_s
             "max_s": max(steady), "mean_s": sum(steady) / len(steady)}
 
 
+def _zenav_up(run_dir: str, steps: int, actors: int, record: bool) -> dict[str, float]:
+    """One ``zenav up`` run (laser, env2); its summary plus, when recording, the
+    recorder's throughput and CPU share from the file."""
+    import subprocess
+
+    from protocol.mcap_log.inspection import inspect_log
+
+    summary_path = os.path.join(run_dir, "bench_summary.json")
+    cmd = [sys.executable, "-m", "deploy.cli", "up", "--obs", "laser", "--actors",
+           str(actors), "--steps", str(steps), "--run-dir", run_dir, "--json", summary_path,
+           "--quiet"] + ([] if record else ["--no-record"])
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=900)
+    if proc.returncode != 0 or not os.path.exists(summary_path):
+        raise RuntimeError(f"zenav up failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    with open(summary_path) as f:
+        summary = json.load(f)
+    out = {"env_steps": summary["env_steps"], "wall_s": summary["wall_s"],
+           "env_steps_per_s": summary["env_steps_per_s"]}
+    if record:
+        ins = inspect_log(os.path.join(run_dir, "run.mcap"))
+        rec = ins.recorder
+        wall = float(rec["wall_s"])
+        messages = sum(t.messages for t in ins.topics.values())
+        nbytes = sum(t.bytes for t in ins.topics.values())
+        out |= {"recorder_messages_per_s": messages / wall,
+                "recorder_raw_samples_per_s": int(rec["received"]) / wall,
+                "recorder_MB_per_s": nbytes / wall / 1e6,
+                "recorder_cpu_share": float(rec["process_cpu_s"]) / wall,
+                "file_complete": ins.read.complete,
+                "transitions_in_file": sum(a.transitions for a in ins.actors.values()),
+                "transitions_sent": summary.get("transitions_sent")}
+    return out
+
+
+def _up_comparison(steps: int, actors: int, repeats: int) -> dict[str, object]:
+    runs: dict[str, list[dict[str, float]]] = {"on": [], "off": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(repeats):
+            for mode in ("on", "off"):
+                runs[mode].append(_zenav_up(os.path.join(tmp, f"{mode}{i}"), steps, actors,
+                                            record=mode == "on"))
+    best = {m: max(runs[m], key=lambda r: r["env_steps_per_s"]) for m in runs}
+    return {"steps": steps, "actors": actors, "runs": runs,
+            "env_steps_per_s_recording": best["on"]["env_steps_per_s"],
+            "env_steps_per_s_no_recording": best["off"]["env_steps_per_s"],
+            "ratio_env_steps_per_s_recording_over_off":
+                best["on"]["env_steps_per_s"] / best["off"]["env_steps_per_s"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="publishing time per mode")
     ap.add_argument("--actors", type=int, default=4)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--chunk-size", type=int, default=RunConfig().recorder.chunk_size)
+    ap.add_argument("--up-steps", type=int, default=6000,
+                    help="env steps of each zenav up run (0: skip the zenav up comparison)")
+    ap.add_argument("--up-repeats", type=int, default=2)
     args = ap.parse_args()
 
     from protocol.session import free_tcp_endpoint
@@ -193,6 +249,11 @@ def main() -> None:
         pub.join(30)
         if pub.is_alive():
             pub.kill()
+    if args.up_steps > 0:
+        up = _up_comparison(args.up_steps, args.actors, args.up_repeats)
+        results["zenav_up"] = up
+        results["ratio_env_steps_per_s_recording_over_off"] = up[
+            "ratio_env_steps_per_s_recording_over_off"]
     print(json.dumps(results, indent=1))
 
 
