@@ -16,6 +16,10 @@ from typing import Sequence
 COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("deploy.config_cli", "print the default run configuration (every key documented)"),
     "world": ("actors.world_cli", "look at a world: top-down map, camera frame and depth"),
+    "up": ("deploy.up", "train on this machine: router, learner, actors, recorder, depth"),
+    "router": ("deploy.commands.router", "run the deployment's Zenoh router"),
+    "learner": ("deploy.commands.learner", "run the learner (replay buffer + SAC / DDPG)"),
+    "actors": ("deploy.commands.actors", "run N actor processes"),
 }
 
 

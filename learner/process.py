@@ -32,7 +32,8 @@ import torch
 import zenoh
 
 from learner.agent import Agent
-from learner.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from learner.checkpoint import (checkpoint_path, latest_checkpoint, load_checkpoint,
+                                prune_checkpoints, save_checkpoint)
 from learner.replay import ReplayBuffer, ReplayError
 from protocol.config import RunConfig
 from protocol.keys import Keys
@@ -43,8 +44,9 @@ from protocol.spaces import ACT_DIM, obs_dim
 
 log = logging.getLogger("zenav.learner")
 
-METRICS_PERIOD_S = 1.0
-FIFO_CAPACITY = 256  # batches buffered between Zenoh and the main loop
+METRICS_PERIOD_S = 0.5  # also the actors' delivery receipts: keep it short
+FIFO_CAPACITY = 8  # batches queued between Zenoh and the main loop: small, so a
+# learner that stops draining (rate limiter) holds the actors back quickly
 UPDATES_PER_TURN = 16  # updates between two drains of the FIFO (keeps ingest latency low)
 KEEP_CHECKPOINTS = 2
 
@@ -87,7 +89,6 @@ class Learner:
                  resume: bool = True) -> None:
         self.cfg, self.session = cfg, session
         self.run_dir = Path(run_dir)
-        self.ckpt_dir = self.run_dir / "checkpoints"
         self.keys = Keys(cfg.run.name)
         lc = cfg.learner
         torch.set_num_threads(lc.threads)
@@ -120,34 +121,42 @@ class Learner:
 
     # -- state --------------------------------------------------------------------------
 
-    def counters(self) -> dict[str, Any]:
-        return {"broadcasts": self.broadcasts, "rejected": self.rejected,
-                "reject_reasons": dict(self.reject_reasons),
-                "accounts": {str(k): asdict(v) for k, v in self.accounts.items()}}
+    def counters(self) -> dict[str, int]:
+        """Flat ``name -> int`` accounting saved with checkpoints and reloaded on resume."""
+        flat = {"broadcasts": self.broadcasts, "rejected": self.rejected}
+        flat.update({f"rejected.{reason}": n for reason, n in self.reject_reasons.items()})
+        for i, acct in self.accounts.items():
+            flat.update({f"actor.{i}.{k}": v for k, v in asdict(acct).items()})
+        return flat
+
+    def _restore_counters(self, flat: dict[str, int]) -> None:
+        self.broadcasts = int(flat.get("broadcasts", 0))
+        self.rejected = int(flat.get("rejected", 0))
+        for name, value in flat.items():
+            parts = name.split(".")
+            if parts[0] == "rejected" and len(parts) == 2:
+                self.reject_reasons[parts[1]] = int(value)
+            elif parts[0] == "actor" and len(parts) == 3:
+                acct = self.accounts.setdefault(int(parts[1]), ActorAccount())
+                setattr(acct, parts[2], int(value))
 
     def _resume(self) -> None:
-        path = latest_checkpoint(self.ckpt_dir)
+        path = latest_checkpoint(self.run_dir)
         if path is None:
             return
-        counters = load_checkpoint(path, self.agent,
-                                   self.buffer if self.cfg.learner.save_replay else None)
-        self.broadcasts = int(counters.get("broadcasts", 0))
-        self.rejected = int(counters.get("rejected", 0))
-        self.reject_reasons.update(counters.get("reject_reasons", {}))
-        self.accounts = {int(k): ActorAccount(**v)
-                         for k, v in counters.get("accounts", {}).items()}
+        state = load_checkpoint(path, self.agent,
+                                self.buffer if self.cfg.learner.save_replay else None)
+        self._restore_counters(state["counters"])
         self.resumed_from = str(path)
         log.info("resumed from %s: %d updates, %d transitions in the buffer",
                  path.name, self.agent.updates, len(self.buffer))
 
     def checkpoint(self) -> Path:
         """Write ``checkpoints/ckpt-<updates>.pt`` atomically; keep the newest few."""
-        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-        path = self.ckpt_dir / f"ckpt-{self.agent.updates:09d}.pt"
-        save_checkpoint(path, self.agent, self.buffer if self.cfg.learner.save_replay else None,
-                        self.counters(), self.cfg)
-        for old in sorted(self.ckpt_dir.glob("ckpt-*.pt"))[:-KEEP_CHECKPOINTS]:
-            old.unlink(missing_ok=True)
+        path = save_checkpoint(checkpoint_path(self.run_dir, self.agent.updates), self.agent,
+                               self.buffer if self.cfg.learner.save_replay else None,
+                               self.counters(), self.cfg)
+        prune_checkpoints(self.run_dir, KEEP_CHECKPOINTS)
         return path
 
     # -- ingest -------------------------------------------------------------------------
@@ -271,7 +280,8 @@ class Learner:
         for reason, count in self.reject_reasons.items():
             values[f"rejected_{reason}"] = count
         for i, a in self.accounts.items():
-            values.update({f"actor{i}_received": a.received, f"actor{i}_gaps": a.gaps,
+            values.update({f"actor{i}_received": a.received, f"actor{i}_next_step": a.next_step,
+                           f"actor{i}_gaps": a.gaps,
                            f"actor{i}_lost": a.lost, f"actor{i}_rejected": a.rejected,
                            f"actor{i}_restarts": a.restarts})
         values.update(self.agent.metrics())
@@ -321,7 +331,7 @@ class Learner:
         final["checkpoint"] = path.name
         self.publish_metrics(final)
         (self.run_dir / "learner.json").write_text(json.dumps(
-            {**final, "counters": self.counters(), "resumed_from": self.resumed_from},
+            {**final, "resumed_from": self.resumed_from},
             indent=2, default=float))
         return final
 

@@ -91,6 +91,9 @@ class ActorsSection:
     max_delay_s: float = _f(0.25, "publish a partial batch after this long", min=0.0)
     random_steps: int = _f(0, "act uniformly at random for at least this many steps "
                            "(always until the first weights arrive)", min=0)
+    max_in_flight: int = _f(2048, "pause while more transitions than this are sent but "
+                            "not yet confirmed by the learner (bounds policy lag); 0 = "
+                            "never pause", min=0)
     restart: bool = _f(True, "zenav up restarts an actor that died")
     threads: int = _f(1, "torch / BLAS threads per actor", min=1)
 

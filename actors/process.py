@@ -1,0 +1,355 @@
+"""The actor process: one NavEnv, a local copy of the policy, transitions out over Zenoh.
+
+Loop, top to bottom (:meth:`Actor.run`):
+
+1. act: uniformly at random until the learner's first weights arrive (broadcast on
+   ``weights`` or answered by ``weights/latest``), then with the newest version held;
+2. step the env, append the transition to a columnar batch (stamped with the policy
+   version that chose the action);
+3. publish the batch on ``transitions/<id>`` when it is full or ``actors.max_delay_s``
+   old (reliable, blocking congestion control: a slow learner slows the actor, nothing
+   is dropped), with a per-actor sequence number;
+4. at an episode end publish its stats on ``episodes/<id>`` and reset.
+
+The actor never resends: a batch published while no learner listens is gone, and the
+learner sees the gap in the sequence numbers. It logs when it loses and regains the
+learner (liveliness), and keeps acting meanwhile with the weights it has.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.config import RunConfig
+from protocol.keys import Keys
+from protocol.messages import (NO_POLICY, EpisodeStats, Metrics, ProtocolError,
+                               TransitionBatch, decode_metrics, decode_weights)
+from protocol.policy import ExportedPolicy, PolicyError
+from protocol.session import (AliveWatcher, declare_alive, episodes_publisher,
+                              metrics_publisher, open_session, query_one,
+                              transitions_publisher)
+
+log = logging.getLogger("zenav.actor")
+
+METRICS_PERIOD_S = 1.0
+DELIVERY_TIMEOUT_S = 30.0  # at stop, wait this long for the learner to confirm receipt
+
+
+@dataclass
+class ActorStats:
+    """Counters an actor publishes on ``metrics/actor-<id>``."""
+
+    env_steps: int = 0
+    transitions_sent: int = 0
+    batches_sent: int = 0
+    episodes: int = 0
+    goals_reached: int = 0
+    collisions: int = 0
+    timeouts: int = 0
+    weights_received: int = 0
+    weights_rejected: int = 0
+    policy_version: int = NO_POLICY
+    learner_alive: bool = False
+    started: float = field(default_factory=time.monotonic)
+
+    def values(self) -> dict[str, int | float | bool]:
+        elapsed = max(time.monotonic() - self.started, 1e-9)
+        v = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "started"}
+        v["env_steps_per_s"] = self.env_steps / elapsed
+        v["pid"] = os.getpid()
+        return v
+
+
+class _Batch:
+    """Preallocated columns of up to ``capacity`` transitions."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, n_ranges: int) -> None:
+        self.capacity, self.n = capacity, 0
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros((capacity, act_dim), np.float32)
+        self.reward = np.zeros(capacity, np.float32)
+        self.terminated = np.zeros(capacity, bool)
+        self.truncated = np.zeros(capacity, bool)
+        self.version = np.zeros(capacity, np.int64)
+        self.pose = np.zeros((capacity, 3), np.float32)
+        self.ranges = np.zeros((capacity, n_ranges), np.float32)
+        self.opened = 0.0
+
+    def add(self, obs, action, reward, next_obs, terminated, truncated, version, pose,
+            ranges) -> None:
+        i = self.n
+        if i == 0:
+            self.opened = time.monotonic()
+        self.obs[i], self.action[i], self.reward[i], self.next_obs[i] = obs, action, reward, next_obs
+        self.terminated[i], self.truncated[i], self.version[i] = terminated, truncated, version
+        self.pose[i], self.ranges[i] = pose, ranges
+        self.n = i + 1
+
+    def take(self, actor_id: int, seq: int, first_step: int) -> TransitionBatch:
+        n, self.n = self.n, 0
+        return TransitionBatch(
+            actor_id=actor_id, seq=seq, first_step=first_step,
+            policy_version=self.version[:n].copy(), obs=self.obs[:n].copy(),
+            action=self.action[:n].copy(), reward=self.reward[:n].copy(),
+            next_obs=self.next_obs[:n].copy(), terminated=self.terminated[:n].copy(),
+            truncated=self.truncated[:n].copy(), pose=self.pose[:n].copy(),
+            ranges_m=self.ranges[:n].copy())
+
+
+class Actor:
+    """One actor: env + policy + publishers on an open Zenoh session."""
+
+    def __init__(self, cfg: RunConfig, actor_id: int, session, env=None) -> None:
+        import gymnasium as gym
+
+        import actors  # noqa: F401  (registers zenav/Nav-v0)
+
+        self.cfg, self.id, self.session = cfg, actor_id, session
+        self.keys = Keys(cfg.run.name)
+        self.stats = ActorStats()
+        self.env = env if env is not None else gym.make(
+            "zenav/Nav-v0", world=cfg.env.world, obs=cfg.env.obs, config=cfg,
+            depth_backend=self._depth_backend()).unwrapped
+        self.obs_dim = int(self.env.observation_space.shape[0])
+        self.act_dim = int(self.env.action_space.shape[0])
+        self.rng = np.random.default_rng(cfg.run.seed + 7919 * (actor_id + 1))
+        self.policy: ExportedPolicy | None = None
+        self._incoming: ExportedPolicy | None = None
+        self._lock = threading.Lock()
+        self._batch = _Batch(cfg.actors.batch_size, self.obs_dim, self.act_dim,
+                             cfg.env.n_beams)
+        self._seq = 0
+        self._first_step = 0
+
+        self._pub = transitions_publisher(session, self.keys, actor_id)
+        self._episodes = episodes_publisher(session, self.keys, actor_id)
+        self._metrics = metrics_publisher(session, self.keys, f"actor-{actor_id}")
+        self._token = declare_alive(session, self.keys, "actor", actor_id)
+        self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
+        self._acked = 0  # the learner's next expected step of ours (metrics/learner)
+        self._learner_metrics = session.declare_subscriber(self.keys.metrics("learner"),
+                                                           self._on_learner_metrics)
+        self._watcher = AliveWatcher(session, self.keys, "learner",
+                                     on_join=self._learner_joined,
+                                     on_leave=self._learner_left)
+
+    # -- weights ----------------------------------------------------------------------
+
+    def _depth_backend(self):
+        if self.cfg.env.obs == "camera" and self.cfg.env.depth_backend == "service":
+            from actors.depth_client import DepthServiceClient
+
+            return DepthServiceClient(self.session, self.cfg, self.id)
+        return None
+
+    def _accept(self, payload: bytes) -> None:
+        try:
+            msg = decode_weights(payload)
+            policy = ExportedPolicy.from_arrays(msg.arrays, msg.meta)
+            if (policy.obs_dim, policy.act_dim) != (self.obs_dim, self.act_dim):
+                raise PolicyError(f"policy spec obs {policy.obs_dim} / act {policy.act_dim} "
+                                  f"does not fit this env ({self.obs_dim} / {self.act_dim})")
+        except (ProtocolError, PolicyError) as exc:
+            self.stats.weights_rejected += 1
+            log.warning("actor %d: rejected weights: %s", self.id, exc)
+            return
+        with self._lock:
+            newest = self._incoming or self.policy
+            if newest is None or policy.version > newest.version:
+                self._incoming = policy
+        self.stats.weights_received += 1
+
+    def _on_weights(self, sample) -> None:  # Zenoh thread: decode and hand over
+        self._accept(sample.payload.to_bytes())
+
+    def fetch_latest(self, timeout_s: float = 2.0) -> bool:
+        """Ask ``weights/latest`` once (a late joiner); True when weights came back."""
+        try:
+            payload = query_one(self.session, self.keys.weights_latest, timeout_s=timeout_s)
+        except RuntimeError as exc:
+            log.info("actor %d: weights/latest: %s", self.id, exc)
+            return False
+        if payload is not None:
+            self._accept(payload)
+        return payload is not None
+
+    def _on_learner_metrics(self, sample) -> None:  # Zenoh thread
+        try:
+            values = decode_metrics(sample.payload.to_bytes()).values
+        except ProtocolError:
+            return
+        self._acked = int(values.get(f"actor{self.id}_next_step", 0))
+
+    def wait_delivered(self, timeout_s: float) -> bool:
+        """Wait until the learner reports having received everything this actor sent.
+
+        Publishing only queues a batch: closing the session right after the last put
+        would discard what the transport still holds (the learner may be applying
+        backpressure). Returns False on time-out or when no learner is alive."""
+        deadline = time.monotonic() + timeout_s
+        while self._acked < self._first_step:
+            if not self.stats.learner_alive or time.monotonic() > deadline:
+                log.warning("actor %d: learner confirmed %d of %d transitions before stop",
+                            self.id, self._acked, self._first_step)
+                return False
+            time.sleep(0.05)
+        return True
+
+    def _throttle(self, stop: threading.Event) -> None:
+        """The actor half of the rate limiter: while the learner lags more than
+        ``actors.max_in_flight`` transitions behind what this actor sent, wait (but
+        never for a learner that is gone: then the actor acts on)."""
+        limit = self.cfg.actors.max_in_flight
+        while (limit and self.stats.learner_alive and self._first_step - self._acked > limit
+               and not stop.is_set()):
+            time.sleep(0.005)
+
+    def _learner_joined(self, role, ident) -> None:
+        if not self.stats.learner_alive:
+            log.info("actor %d: learner %s is up", self.id, ident)
+        self.stats.learner_alive = True
+
+    def _learner_left(self, role, ident) -> None:
+        self.stats.learner_alive = bool(self._watcher.members())
+        if not self.stats.learner_alive:
+            log.warning("actor %d: lost the learner; acting on with policy version %d",
+                        self.id, self.stats.policy_version)
+
+    def _swap_policy(self) -> None:
+        with self._lock:
+            incoming, self._incoming = self._incoming, None
+        if incoming is not None:
+            if self.policy is None:
+                log.info("actor %d: first weights (version %d); leaving random actions",
+                         self.id, incoming.version)
+            self.policy = incoming
+            self.stats.policy_version = incoming.version
+
+    # -- acting -----------------------------------------------------------------------
+
+    def _action(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
+        self._swap_policy()
+        if self.policy is None or self.stats.env_steps < self.cfg.actors.random_steps:
+            return self.rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32), NO_POLICY
+        return self.policy.act(obs, deterministic=False, rng=self.rng), self.policy.version
+
+    def _flush(self) -> None:
+        if self._batch.n == 0:
+            return
+        n = self._batch.n
+        msg = self._batch.take(self.id, self._seq, self._first_step)
+        self._pub.put(msg.encode())
+        self._seq += 1
+        self._first_step += n
+        self.stats.batches_sent += 1
+        self.stats.transitions_sent += n
+
+    def publish_metrics(self, final: bool = False) -> None:
+        values = self.stats.values()
+        values["final"] = final
+        self._metrics.put(Metrics(f"actor-{self.id}", values).encode())
+
+    def run(self, stop: threading.Event, max_steps: int | None = None) -> ActorStats:
+        """Act until ``stop`` is set (or ``max_steps`` env steps); flush and report."""
+        self.fetch_latest(timeout_s=1.0)
+        obs, info = self.env.reset(seed=self.cfg.run.seed + self.id)
+        ep_return, ep_len, ep_goals, ep_start = 0.0, 0, 0, time.monotonic()
+        last_metrics = time.monotonic()
+        max_delay = self.cfg.actors.max_delay_s
+        while not stop.is_set() and (max_steps is None or self.stats.env_steps < max_steps):
+            action, version = self._action(obs)
+            next_obs, reward, terminated, truncated, info = self.env.step(action)
+            x, y = info["position"]
+            self._batch.add(obs, action, reward, next_obs, terminated, truncated, version,
+                            (x, y, info["yaw"]), info["ranges_m"])
+            self.stats.env_steps += 1
+            ep_return += reward
+            ep_len += 1
+            if info["event"] == "arrived":
+                ep_goals += 1
+                self.stats.goals_reached += 1
+            if (self._batch.n >= self._batch.capacity
+                    or time.monotonic() - self._batch.opened >= max_delay):
+                self._flush()
+            self._throttle(stop)
+            if terminated or truncated:
+                outcome = {"collision": "collision", "timeout": "timeout"}.get(
+                    info["event"], "done")
+                self.stats.collisions += outcome == "collision"
+                self.stats.timeouts += outcome == "timeout"
+                self.stats.episodes += 1
+                self._episodes.put(EpisodeStats(
+                    actor_id=self.id, episode=self.stats.episodes - 1,
+                    episode_return=float(ep_return), length=ep_len, goals_reached=ep_goals,
+                    outcome=outcome, policy_version=self.stats.policy_version,
+                    env_steps=self.stats.env_steps,
+                    wall_time_s=time.monotonic() - ep_start).encode())
+                if self.policy is not None:
+                    self.policy.reset_noise()
+                obs, info = self.env.reset()
+                ep_return, ep_len, ep_goals, ep_start = 0.0, 0, 0, time.monotonic()
+            else:
+                obs = next_obs
+            if time.monotonic() - last_metrics >= METRICS_PERIOD_S:
+                self.publish_metrics()
+                last_metrics = time.monotonic()
+        self._flush()
+        self.wait_delivered(DELIVERY_TIMEOUT_S)
+        self.publish_metrics(final=True)
+        return self.stats
+
+    def close(self) -> None:
+        for thing in (self._watcher, self._weights_sub, self._learner_metrics, self._token,
+                      self._pub,
+                      self._episodes, self._metrics):
+            try:
+                thing.undeclare()
+            except Exception:  # already gone with a dying session: nothing to release
+                pass
+        self.env.close()
+
+
+def limit_threads(n: int = 1) -> None:
+    """One BLAS / OpenMP thread per actor so N actors and the learner share the cores.
+    Set before numpy's first BLAS call (spawned children inherit the variables)."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(n)
+
+
+def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
+              handle_sigint: bool = False) -> None:
+    """Spawn target: run actor ``actor_id`` until SIGTERM (or ``max_steps``).
+
+    Under ``zenav up`` SIGINT is ignored (the launcher stops children with SIGTERM so
+    they flush their last batch); ``zenav actors`` alone stops on Ctrl-C too.
+    """
+    from protocol.config import config_from_toml
+
+    limit_threads(1)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    cfg = config_from_toml(config_toml)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, (lambda *_: stop.set()) if handle_sigint else signal.SIG_IGN)
+    session = open_session(cfg, "actor")
+    actor = None
+    try:
+        actor = Actor(cfg, actor_id, session)
+        stats = actor.run(stop, max_steps)
+        log.info("actor %d: stopped after %d env steps, %d transitions sent in %d batches",
+                 actor_id, stats.env_steps, stats.transitions_sent, stats.batches_sent)
+    finally:
+        if actor is not None:
+            actor.close()
+        session.close()
+
+
+__all__ = ["Actor", "ActorStats", "run_actor", "limit_threads"]

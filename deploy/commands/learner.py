@@ -1,0 +1,29 @@
+"""``zenav learner``: the learner alone (replay buffer + SAC / DDPG), for deployments
+where actors run elsewhere. Resumes from the newest checkpoint in ``--run-dir``."""
+
+from __future__ import annotations
+
+import argparse
+
+from deploy.commands.common import add_role_arguments, role_config
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_role_arguments(parser)
+    parser.add_argument("--run-dir", help="checkpoints go (and are resumed from) here "
+                                          "(run.run_dir)")
+    parser.add_argument("--warm-start", metavar="FILE.mcap",
+                        help="fill the replay buffer from a recorded log first "
+                             "(learner.warm_start)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from learner.process import run_learner
+
+    cfg = role_config(args)
+    if args.run_dir:
+        cfg.run.run_dir = args.run_dir
+    if args.warm_start:
+        cfg.learner.warm_start = args.warm_start
+    run_learner(cfg.to_toml(), cfg.run.run_dir, handle_sigint=True)
+    return 0

@@ -1,0 +1,289 @@
+"""``zenav up``: a whole training on this machine.
+
+Starts a Zenoh router in this process (loopback, multicast scouting off), then spawns
+the learner, the recorder, the depth service (camera mode) and ``actors.count`` actors;
+shows live progress; stops after ``--steps`` env steps, on Ctrl-C or SIGTERM; shuts the
+roles down in the order that loses nothing (actors flush, then the learner drains and
+checkpoints, then the recorder closes its file); writes ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from deploy.cli import add_config_arguments
+from deploy.progress import ProgressDisplay
+from deploy.supervisor import Supervisor
+from protocol.config import RunConfig, load_config
+
+log = logging.getLogger("zenav.up")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--steps", type=int, default=None,
+                        help="stop after this many env steps in total (default: until Ctrl-C)")
+    parser.add_argument("--actors", type=int, default=None, help="actor processes (actors.count)")
+    parser.add_argument("--obs", choices=("laser", "camera"), help="env.obs")
+    parser.add_argument("--algo", choices=("sac", "ddpg"), help="learner.algo")
+    parser.add_argument("--world", help="env.world: env1, env2, eval1, eval2 or a scenario file")
+    parser.add_argument("--run-dir", help="run.run_dir: checkpoints, run.mcap, summary.json")
+    parser.add_argument("--json", metavar="FILE", help="also write the summary here")
+    parser.add_argument("--no-record", action="store_true", help="recorder.enabled = false")
+    parser.add_argument("--quiet", action="store_true", help="no live display")
+
+
+def flag_overrides(args: argparse.Namespace) -> list[str]:
+    """The ``--set`` equivalents of the convenience flags (flags win over --set)."""
+    out = list(args.overrides)
+    for flag, key in (("actors", "actors.count"), ("obs", "env.obs"),
+                      ("algo", "learner.algo"), ("world", "env.world"),
+                      ("run_dir", "run.run_dir")):
+        value = getattr(args, flag)
+        if value is not None:
+            out.append(f"{key}={json.dumps(value)}")
+    if args.no_record:
+        out.append("recorder.enabled=false")
+    return out
+
+
+@dataclass
+class RunTotals:
+    """What the launcher hears on ``metrics/**`` and ``episodes/**`` (Zenoh threads)."""
+
+    actors: dict[int, dict[str, Any]] = field(default_factory=dict)  # newest metrics
+    banked: dict[str, int] = field(default_factory=dict)  # earlier incarnations' counts
+    learner: dict[str, Any] = field(default_factory=dict)
+    episodes: int = 0
+    arrivals: int = 0  # episodes with at least one goal reached
+    recent_returns: list[float] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    BANKED = ("env_steps", "transitions_sent", "goals_reached", "collisions", "episodes")
+
+    def on_actor(self, ident: int, values: dict[str, Any]) -> None:
+        with self.lock:
+            old = self.actors.get(ident)
+            if old is not None and values["env_steps"] < old["env_steps"]:
+                for k in self.BANKED:  # a restarted actor counts from 0 again
+                    self.banked[k] = self.banked.get(k, 0) + int(old[k])
+            self.actors[ident] = values
+
+    def total(self, key: str) -> int:
+        with self.lock:
+            return self.banked.get(key, 0) + sum(int(v[key]) for v in self.actors.values())
+
+    def on_episode(self, ep: Any) -> None:
+        with self.lock:
+            self.episodes += 1
+            self.arrivals += ep.goals_reached > 0
+            self.recent_returns = (self.recent_returns + [ep.episode_return])[-50:]
+
+
+def _listen(totals: RunTotals, session, cfg: RunConfig) -> list:
+    from protocol.keys import Keys
+    from protocol.messages import ProtocolError, decode_episode, decode_metrics
+
+    keys = Keys(cfg.run.name)
+
+    def on_metrics(sample) -> None:
+        try:
+            m = decode_metrics(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        if m.component == "learner":
+            totals.learner = m.values
+        elif m.component.startswith("actor-"):
+            totals.on_actor(int(m.component[6:]), m.values)
+
+    def on_episode(sample) -> None:
+        try:
+            totals.on_episode(decode_episode(sample.payload.to_bytes()))
+        except ProtocolError:
+            return
+
+    return [session.declare_subscriber(keys.metrics_all, on_metrics),
+            session.declare_subscriber(keys.episodes_all, on_episode)]
+
+
+def child_config(cfg: RunConfig, endpoint: str) -> RunConfig:
+    """The children's configuration: clients of the in-process router."""
+    child = copy.deepcopy(cfg)
+    child.zenoh.mode = "client"
+    child.zenoh.connect = [endpoint]
+    return child
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    cfg = load_config(args.config, flag_overrides(args))
+    if args.steps is not None and args.steps < 1:
+        raise SystemExit("zenav up: --steps must be positive")
+    return launch(cfg, steps=args.steps, json_path=args.json, quiet=args.quiet)
+
+
+def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = None,
+           quiet: bool = False) -> int:
+    """Run the whole system until ``steps`` env steps (or a signal); 0 on success."""
+    from actors.process import limit_threads, run_actor
+    from learner.process import run_learner
+    from protocol.session import free_tcp_endpoint, open_session, start_router
+
+    run_dir = Path(cfg.run.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(cfg.to_toml())
+    endpoint = (cfg.zenoh.listen or [free_tcp_endpoint()])[0]
+    child = child_config(cfg, endpoint)
+    toml = child.to_toml()
+
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set())
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    limit_threads(1)  # inherited by the spawned children
+    router = start_router([endpoint], cfg)
+    monitor = open_session(child, "launcher")
+    totals = RunTotals()
+    subs = _listen(totals, monitor, cfg)
+    sup = Supervisor()
+    started = time.monotonic()
+    failure: str | None = None
+    count = cfg.actors.count
+    per_actor = math.ceil(steps / count) if steps else None
+    actor_names = [f"actor-{cfg.actors.first_id + i}" for i in range(count)]
+    try:
+        sup.add("learner", run_learner, toml, str(run_dir))
+        if cfg.recorder.enabled:
+            from protocol.mcap_log.recorder import run_recorder
+
+            sup.add("recorder", run_recorder, toml, str(_mcap_path(cfg)))
+        if cfg.env.obs == "camera" and cfg.env.depth_backend == "service":
+            from depth_service.service import run_depth_service
+
+            sup.add("depth", run_depth_service, toml)
+        # Actors publish only once the learner (and recorder) listen: nothing is lost.
+        _wait_for_roles(monitor, cfg, sup, [n for n in ("learner", "recorder", "depth")
+                                            if any(c.name == n for c in sup.children)])
+        for i, name in enumerate(actor_names):
+            sup.add(name, run_actor, toml, cfg.actors.first_id + i, per_actor,
+                    restart=cfg.actors.restart)
+        display = ProgressDisplay(totals, steps, quiet=quiet)
+        with display:
+            while not stop.is_set():
+                dead = sup.poll()
+                if any(c.name == "learner" for c in dead):
+                    code = sup.children[0].exit_codes[-1]
+                    failure = f"the learner died (exit code {code}); stopping the run"
+                    break
+                if any(c.name not in actor_names for c in dead):
+                    failure = f"{dead[0].name} died; stopping the run"
+                    break
+                if steps is not None and totals.total("env_steps") >= steps:
+                    break
+                if all(_finished(c) for c in sup.children if c.name in actor_names):
+                    break
+                display.update()
+                time.sleep(0.2)
+            display.update()
+    except RuntimeError as exc:  # a role failed to start
+        failure = str(exc)
+    finally:
+        if failure:
+            log.error(failure)
+        # Order matters: actors flush their last batch, then the learner drains it.
+        sup.stop(actor_names, grace_s=45.0)  # they wait for the learner's receipt
+        sup.stop(["depth"])
+        sup.stop(["learner"], grace_s=60.0)
+        sup.stop(["recorder"])
+        sup.stop()
+        for sub in subs:
+            sub.undeclare()
+        monitor.close()
+        router.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    summary = make_summary(cfg, totals, run_dir, time.monotonic() - started, sup)
+    summary["failure"] = failure
+    text = json.dumps(summary, indent=2)
+    (run_dir / "summary.json").write_text(text)
+    if json_path:
+        Path(json_path).write_text(text)
+    log.info("run finished: %d env steps, %d updates, %d lost, summary in %s",
+             summary["env_steps"], summary["updates"], summary["transitions_lost"],
+             run_dir / "summary.json")
+    return 1 if failure else 0
+
+
+def _wait_for_roles(session, cfg: RunConfig, sup: Supervisor, roles: list[str],
+                    timeout_s: float = 120.0) -> None:
+    """Block until every role in ``roles`` holds its liveliness token; a child that
+    dies meanwhile or a time-out raises RuntimeError naming it."""
+    from protocol.keys import Keys
+    from protocol.session import AliveWatcher
+
+    watcher = AliveWatcher(session, Keys(cfg.run.name))
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            up = {role for role, _ in watcher.members()}
+            missing = [r for r in roles if r not in up]
+            if not missing:
+                return
+            dead = sup.poll()
+            if dead:
+                raise RuntimeError(f"{dead[0].name} exited with code "
+                                   f"{dead[0].exit_codes[-1]} while starting")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{', '.join(missing)} did not come up within "
+                                   f"{timeout_s:.0f} s")
+            time.sleep(0.05)
+    finally:
+        watcher.undeclare()
+
+
+def _finished(child) -> bool:
+    return child.process is None and bool(child.exit_codes) and child.exit_codes[-1] == 0
+
+
+def _mcap_path(cfg: RunConfig) -> Path:
+    return Path(cfg.recorder.path) if cfg.recorder.path else Path(cfg.run.run_dir) / "run.mcap"
+
+
+def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float,
+                 sup: Supervisor) -> dict[str, Any]:
+    """``summary.json``: counts from the actors' final metrics and the learner's report."""
+    learner_file = run_dir / "learner.json"
+    learner = json.loads(learner_file.read_text()) if learner_file.exists() else totals.learner
+    sent = totals.total("transitions_sent")
+    received = int(learner.get("transitions_received", 0))
+    env_steps = totals.total("env_steps")
+    updates = int(learner.get("updates", 0))
+    with totals.lock:
+        per_actor = {str(i): {k: v[k] for k in ("env_steps", "transitions_sent",
+                                                "weights_received", "policy_version")}
+                     for i, v in sorted(totals.actors.items())}
+    return {
+        "run": cfg.run.name, "run_dir": str(run_dir), "obs": cfg.env.obs,
+        "algo": cfg.learner.algo, "world": cfg.env.world, "actors": cfg.actors.count,
+        "env_steps": env_steps, "updates": updates,
+        "transitions_sent": sent, "transitions_received": received,
+        "transitions_lost": max(0, sent - received - int(learner.get("rejected_rows", 0))),
+        "transitions_rejected": int(learner.get("transitions_rejected", 0)),
+        "sequence_gaps": int(learner.get("sequence_gaps", 0)),
+        "weight_versions": int(learner.get("weight_versions", 0)),
+        "episodes": totals.total("episodes"), "goals_reached": totals.total("goals_reached"),
+        "collisions": totals.total("collisions"),
+        "wall_s": wall_s, "env_steps_per_s": env_steps / wall_s if wall_s else 0.0,
+        "updates_per_s": updates / wall_s if wall_s else 0.0,
+        "actor_restarts": sum(c.restarts for c in sup.children),
+        "per_actor": per_actor, "checkpoint": learner.get("checkpoint"),
+    }
