@@ -246,6 +246,51 @@ def test_scan_geometry_follows_the_sensor_config():
     assert (g.start_angle, g.end_angle) == (a[0], a[-1]) and g.start_angle < 0 < g.end_angle
 
 
+def test_jpeg_camera_frames_decode_to_the_frame():
+    from protocol.mcap_log.foxglove import compressed_image
+
+    y, x = np.mgrid[0:48, 0:64]
+    rgb = np.stack([x * 4, y * 5, np.full_like(x, 128)], axis=-1).astype(np.uint8)
+    msg = compressed_image(1_500_000_000_123_456_789, DepthRequest(3, 7, rgb))
+    validator = jsonschema.Draft202012Validator(
+        json.loads((FOXGLOVE / "CompressedImage.json").read_text()))
+    validator.validate(msg)
+    assert msg["format"] == "jpeg" and msg["frame_id"] == "actor3/camera"
+    assert msg["timestamp"] == {"sec": 1_500_000_000, "nsec": 123_456_789}
+    image = np.asarray(Image.open(io.BytesIO(base64.b64decode(msg["data"]))))
+    assert image.shape == rgb.shape and np.abs(image.astype(int) - rgb).mean() < 3
+    with pytest.raises(ValueError, match="format"):
+        compressed_image(0, DepthRequest(3, 7, rgb), fmt="bmp")
+
+
+def test_commands_exit_non_zero_only_when_strict_or_nothing_read(recording, tmp_path,
+                                                                 capsys):
+    import argparse
+
+    from protocol.mcap_log import inspect_cli, replay_cli
+
+    path, cfg, _ = recording
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:len(data) // 2])
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(data[:30])
+
+    def run(module, *argv: str) -> int:
+        parser = argparse.ArgumentParser()
+        module.add_arguments(parser)
+        return module.run(parser.parse_args([*argv]))
+
+    replay_args = ["--max", "--wait", "0", "--connect", cfg.zenoh.connect[0], "--run", "cli"]
+    assert run(replay_cli, str(cut), *replay_args) == 0
+    out = capsys.readouterr().out
+    assert "stopped at byte" in out and "published" in out
+    assert run(replay_cli, str(cut), *replay_args, "--strict") == 1
+    assert run(inspect_cli, str(cut)) == 0 and run(inspect_cli, str(cut), "--strict") == 1
+    assert run(inspect_cli, str(empty)) == 1  # nothing could be read
+    assert run(inspect_cli, str(tmp_path / "missing.mcap")) == 1
+
+
 def test_replay_delivers_the_same_transitions_to_a_fresh_learner(recording, endpoint):
     path, cfg, published = recording
     learner = open_session(cfg, "learner")
