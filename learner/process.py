@@ -23,8 +23,6 @@ import logging
 import signal
 import threading
 import time
-from collections import Counter
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,10 +32,11 @@ import zenoh
 from learner.agent import Agent
 from learner.checkpoint import (checkpoint_path, latest_checkpoint, load_checkpoint,
                                 prune_checkpoints, save_checkpoint)
+from learner.ingest import Ingest
 from learner.replay import ReplayBuffer, ReplayError
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import NO_POLICY, Metrics, PolicyWeights, ProtocolError, decode_transitions
+from protocol.messages import NO_POLICY, Metrics, PolicyWeights
 from protocol.session import (AliveWatcher, declare_alive, metrics_publisher,
                               weights_publisher)
 from protocol.spaces import ACT_DIM, obs_dim
@@ -62,26 +61,6 @@ def make_agent(cfg: RunConfig, obs_size: int, act_size: int = ACT_DIM) -> Agent:
     return DDPG(obs_size, act_size, cfg.ddpg, cfg.learner.device)
 
 
-@dataclass
-class ActorAccount:
-    """What the learner knows of one actor's stream (per actor id)."""
-
-    received: int = 0  # transitions inserted
-    batches: int = 0
-    rejected: int = 0  # batches rejected
-    gaps: int = 0  # sequence gaps seen
-    lost: int = 0  # transitions missing in those gaps
-    restarts: int = 0  # the actor's sequence started again at 0
-    next_seq: int = -1  # -1: nothing seen yet
-    next_step: int = 0
-    sent_before: int = 0  # transitions of earlier incarnations (before a restart)
-
-    @property
-    def sent_seen(self) -> int:
-        """Transitions the actor had sent up to its newest batch seen here."""
-        return self.sent_before + self.next_step
-
-
 class Learner:
     """Replay buffer + agent + Zenoh plumbing on an open session."""
 
@@ -96,13 +75,9 @@ class Learner:
         self.obs_dim = obs_dim(cfg)
         self.agent = make_agent(cfg, self.obs_dim)
         self.buffer = ReplayBuffer(lc.replay_capacity, self.obs_dim, ACT_DIM, seed=cfg.run.seed)
-        self.accounts: dict[int, ActorAccount] = {}
-        self.reject_reasons: Counter[str] = Counter()
-        self.rejected = 0
+        self.ingest = Ingest(self.keys, self.buffer)
         self.broadcasts = 0
         self.resumed_from: str | None = None
-        self._lag_sum = 0.0
-        self._lag_rows = 0
         self._last_policy: bytes | None = None
         self._policy_lock = threading.Lock()
         if resume:
@@ -122,23 +97,8 @@ class Learner:
     # -- state --------------------------------------------------------------------------
 
     def counters(self) -> dict[str, int]:
-        """Flat ``name -> int`` accounting saved with checkpoints and reloaded on resume."""
-        flat = {"broadcasts": self.broadcasts, "rejected": self.rejected}
-        flat.update({f"rejected.{reason}": n for reason, n in self.reject_reasons.items()})
-        for i, acct in self.accounts.items():
-            flat.update({f"actor.{i}.{k}": v for k, v in asdict(acct).items()})
-        return flat
-
-    def _restore_counters(self, flat: dict[str, int]) -> None:
-        self.broadcasts = int(flat.get("broadcasts", 0))
-        self.rejected = int(flat.get("rejected", 0))
-        for name, value in flat.items():
-            parts = name.split(".")
-            if parts[0] == "rejected" and len(parts) == 2:
-                self.reject_reasons[parts[1]] = int(value)
-            elif parts[0] == "actor" and len(parts) == 3:
-                acct = self.accounts.setdefault(int(parts[1]), ActorAccount())
-                setattr(acct, parts[2], int(value))
+        """Flat ``name -> int`` state saved with checkpoints and reloaded on resume."""
+        return {"broadcasts": self.broadcasts, **self.ingest.counters()}
 
     def _resume(self) -> None:
         path = latest_checkpoint(self.run_dir)
@@ -146,7 +106,8 @@ class Learner:
             return
         state = load_checkpoint(path, self.agent,
                                 self.buffer if self.cfg.learner.save_replay else None)
-        self._restore_counters(state["counters"])
+        self.ingest.restore(state["counters"])
+        self.broadcasts = int(state["counters"].get("broadcasts", 0))
         self.resumed_from = str(path)
         log.info("resumed from %s: %d updates, %d transitions in the buffer",
                  path.name, self.agent.updates, len(self.buffer))
@@ -161,62 +122,6 @@ class Learner:
 
     # -- ingest -------------------------------------------------------------------------
 
-    def _reject(self, actor_id: int | None, reason: str, detail: str) -> None:
-        self.rejected += 1
-        self.reject_reasons[reason] += 1
-        if actor_id is not None:
-            self.accounts.setdefault(actor_id, ActorAccount()).rejected += 1
-        if self.reject_reasons[reason] <= 3 or self.reject_reasons[reason] % 1000 == 0:
-            log.warning("rejected a transition batch (%s, %d so far): %s", reason,
-                        self.reject_reasons[reason], detail)
-
-    def ingest(self, key: str, payload: bytes) -> int:
-        """Validate one ``transitions/<id>`` payload and insert it; returns rows added
-        (0 when rejected: counted, logged, buffer untouched)."""
-        try:
-            kind, key_id = self.keys.parse(key)
-        except ProtocolError as exc:
-            self._reject(None, "bad_key", str(exc))
-            return 0
-        key_id = key_id if isinstance(key_id, int) else None
-        try:
-            msg = decode_transitions(payload)
-        except ProtocolError as exc:
-            self._reject(key_id, "malformed", str(exc))
-            return 0
-        if kind != "transitions" or msg.actor_id != key_id:
-            self._reject(key_id, "actor_id_mismatch",
-                         f"batch of actor {msg.actor_id} on key {key}")
-            return 0
-        acct = self.accounts.setdefault(msg.actor_id, ActorAccount())
-        n = len(msg)
-        if msg.seq < acct.next_seq and msg.seq != 0:
-            self._reject(msg.actor_id, "stale_seq",
-                         f"actor {msg.actor_id} seq {msg.seq} < expected {acct.next_seq}")
-            return 0
-        try:
-            self.buffer.add_batch(msg.obs, msg.action, msg.reward, msg.next_obs,
-                                  msg.terminated, msg.actor_id, msg.policy_version)
-        except ReplayError as exc:
-            self._reject(msg.actor_id, "invalid_values", str(exc))
-            return 0
-        if acct.next_seq >= 0 and msg.seq == 0 and acct.next_seq > 0:
-            acct.restarts += 1  # a new incarnation of this actor id
-            acct.sent_before += acct.next_step
-            acct.next_step = 0
-            log.info("actor %d restarted its stream", msg.actor_id)
-        elif msg.seq > max(acct.next_seq, 0):
-            acct.gaps += 1
-            acct.lost += max(0, msg.first_step - acct.next_step)
-        acct.next_seq, acct.next_step = msg.seq + 1, msg.first_step + n
-        acct.received += n
-        acct.batches += 1
-        acted = msg.policy_version[msg.policy_version != NO_POLICY]
-        if acted.size:
-            self._lag_sum += float((self.agent.updates - acted).sum())
-            self._lag_rows += int(acted.size)
-        return n
-
     def drain(self, max_batches: int = FIFO_CAPACITY) -> int:
         """Ingest up to ``max_batches`` queued payloads; returns batches taken."""
         taken = 0
@@ -224,7 +129,8 @@ class Learner:
             sample = self._sub.try_recv()
             if sample is None:
                 break
-            self.ingest(str(sample.key_expr), sample.payload.to_bytes())
+            self.ingest.ingest(str(sample.key_expr), sample.payload.to_bytes(),
+                               self.agent.updates)
             taken += 1
         return taken
 
@@ -264,26 +170,13 @@ class Learner:
     # -- metrics ------------------------------------------------------------------------
 
     def metrics(self, updates_per_s: float, final: bool = False) -> dict[str, Any]:
-        received = sum(a.received for a in self.accounts.values())
         values: dict[str, Any] = {
             "updates": self.agent.updates, "updates_per_s": updates_per_s,
-            "buffer_size": len(self.buffer), "transitions_received": received,
-            "transitions_sent_seen": sum(a.sent_seen for a in self.accounts.values()),
-            "transitions_lost": sum(a.lost for a in self.accounts.values()),
-            "sequence_gaps": sum(a.gaps for a in self.accounts.values()),
-            "transitions_rejected": self.rejected, "weight_versions": self.broadcasts,
+            "buffer_size": len(self.buffer), "weight_versions": self.broadcasts,
             "weight_version": self.agent.updates if self.broadcasts else NO_POLICY,
-            "policy_lag_updates": self._lag_sum / self._lag_rows if self._lag_rows else 0.0,
+            "policy_lag_updates": self.ingest.take_policy_lag(),
             "actors_alive": len(self._watcher.members()), "final": final,
-        }
-        self._lag_sum, self._lag_rows = 0.0, 0
-        for reason, count in self.reject_reasons.items():
-            values[f"rejected_{reason}"] = count
-        for i, a in self.accounts.items():
-            values.update({f"actor{i}_received": a.received, f"actor{i}_next_step": a.next_step,
-                           f"actor{i}_gaps": a.gaps,
-                           f"actor{i}_lost": a.lost, f"actor{i}_rejected": a.rejected,
-                           f"actor{i}_restarts": a.restarts})
+            **self.ingest.metrics()}
         values.update(self.agent.metrics())
         return values
 
@@ -381,9 +274,9 @@ def warm_start(learner: Learner, path: str) -> int:
                                               batch.next_obs, batch.terminated,
                                               batch.actor_id, batch.policy_version)
         except ReplayError as exc:
-            learner._reject(batch.actor_id, "invalid_values", str(exc))
+            learner.ingest.reject(batch.actor_id, "invalid_values", str(exc))
     log.info("warm start: %d transitions from %s", added, path)
     return added
 
 
-__all__ = ["Learner", "ActorAccount", "make_agent", "run_learner", "warm_start"]
+__all__ = ["Learner", "make_agent", "run_learner", "warm_start"]

@@ -1,0 +1,150 @@
+"""Transition ingest: validate a ``transitions/<id>`` payload, account for it per actor,
+insert it into the replay buffer. No Zenoh here, so it is tested on bytes alone.
+
+Accounting per actor id (:class:`ActorAccount`): batches carry a per-actor sequence
+number ``seq`` and the actor's step counter ``first_step`` of their first row. A jump
+in ``seq`` is a gap (``first_step`` says how many transitions it held); ``seq`` back
+at 0 is a restarted actor (a new stream); any other step back is stale and rejected.
+A rejected payload is counted by reason and never reaches the buffer.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import asdict, dataclass
+
+from learner.replay import ReplayBuffer, ReplayError
+from protocol.keys import Keys
+from protocol.messages import NO_POLICY, ProtocolError, decode_transitions
+
+log = logging.getLogger("zenav.learner")
+
+
+@dataclass
+class ActorAccount:
+    """What the learner knows of one actor's stream (per actor id)."""
+
+    received: int = 0  # transitions inserted
+    batches: int = 0
+    rejected: int = 0  # batches rejected
+    gaps: int = 0  # sequence gaps seen
+    lost: int = 0  # transitions missing in those gaps
+    restarts: int = 0  # the actor's sequence started again at 0
+    next_seq: int = -1  # -1: nothing seen yet
+    next_step: int = 0
+    sent_before: int = 0  # transitions of earlier incarnations (before a restart)
+
+    @property
+    def sent_seen(self) -> int:
+        """Transitions the actor had sent up to its newest batch seen here."""
+        return self.sent_before + self.next_step
+
+
+class Ingest:
+    """Validated, accounted insertion of transition batches into ``buffer``."""
+
+    def __init__(self, keys: Keys, buffer: ReplayBuffer) -> None:
+        self.keys, self.buffer = keys, buffer
+        self.accounts: dict[int, ActorAccount] = {}
+        self.reject_reasons: Counter[str] = Counter()
+        self.rejected = 0
+        self._lag_sum = 0.0
+        self._lag_rows = 0
+
+    def reject(self, actor_id: int | None, reason: str, detail: str) -> None:
+        self.rejected += 1
+        self.reject_reasons[reason] += 1
+        if actor_id is not None:
+            self.accounts.setdefault(actor_id, ActorAccount()).rejected += 1
+        if self.reject_reasons[reason] <= 3 or self.reject_reasons[reason] % 1000 == 0:
+            log.warning("rejected a transition batch (%s, %d so far): %s", reason,
+                        self.reject_reasons[reason], detail)
+
+    def ingest(self, key: str, payload: bytes, updates: int = 0) -> int:
+        """Validate one ``transitions/<id>`` payload and insert it; returns rows added
+        (0 when rejected: counted, logged, buffer untouched). ``updates`` is the
+        learner's update count now, for the policy lag of the rows."""
+        try:
+            kind, key_id = self.keys.parse(key)
+        except ProtocolError as exc:
+            self.reject(None, "bad_key", str(exc))
+            return 0
+        key_id = key_id if isinstance(key_id, int) else None
+        try:
+            msg = decode_transitions(payload)
+        except ProtocolError as exc:
+            self.reject(key_id, "malformed", str(exc))
+            return 0
+        if kind != "transitions" or msg.actor_id != key_id:
+            self.reject(key_id, "actor_id_mismatch",
+                         f"batch of actor {msg.actor_id} on key {key}")
+            return 0
+        acct = self.accounts.setdefault(msg.actor_id, ActorAccount())
+        n = len(msg)
+        if msg.seq < acct.next_seq and msg.seq != 0:
+            self.reject(msg.actor_id, "stale_seq",
+                         f"actor {msg.actor_id} seq {msg.seq} < expected {acct.next_seq}")
+            return 0
+        try:
+            self.buffer.add_batch(msg.obs, msg.action, msg.reward, msg.next_obs,
+                                  msg.terminated, msg.actor_id, msg.policy_version)
+        except ReplayError as exc:
+            self.reject(msg.actor_id, "invalid_values", str(exc))
+            return 0
+        if acct.next_seq >= 0 and msg.seq == 0 and acct.next_seq > 0:
+            acct.restarts += 1  # a new incarnation of this actor id
+            acct.sent_before += acct.next_step
+            acct.next_step = 0
+            log.info("actor %d restarted its stream", msg.actor_id)
+        elif msg.seq > max(acct.next_seq, 0):
+            acct.gaps += 1
+            acct.lost += max(0, msg.first_step - acct.next_step)
+        acct.next_seq, acct.next_step = msg.seq + 1, msg.first_step + n
+        acct.received += n
+        acct.batches += 1
+        acted = msg.policy_version[msg.policy_version != NO_POLICY]
+        if acted.size:
+            self._lag_sum += float((updates - acted).sum())
+            self._lag_rows += int(acted.size)
+        return n
+
+    def take_policy_lag(self) -> float:
+        """Mean policy lag (updates) of the rows ingested since the last call."""
+        lag = self._lag_sum / self._lag_rows if self._lag_rows else 0.0
+        self._lag_sum, self._lag_rows = 0.0, 0
+        return lag
+
+    def counters(self) -> dict[str, int]:
+        """Flat ``name -> int`` accounting (saved with checkpoints)."""
+        flat = {"rejected": self.rejected}
+        flat.update({f"rejected.{reason}": n for reason, n in self.reject_reasons.items()})
+        for i, acct in self.accounts.items():
+            flat.update({f"actor.{i}.{k}": v for k, v in asdict(acct).items()})
+        return flat
+
+    def restore(self, flat: dict[str, int]) -> None:
+        """Inverse of :meth:`counters`."""
+        self.rejected = int(flat.get("rejected", 0))
+        for name, value in flat.items():
+            parts = name.split(".")
+            if parts[0] == "rejected" and len(parts) == 2:
+                self.reject_reasons[parts[1]] = int(value)
+            elif parts[0] == "actor" and len(parts) == 3:
+                acct = self.accounts.setdefault(int(parts[1]), ActorAccount())
+                setattr(acct, parts[2], int(value))
+
+    def metrics(self) -> dict[str, int]:
+        """Totals and per-actor figures for ``metrics/learner``."""
+        acc = self.accounts.values()
+        values = {"transitions_received": sum(a.received for a in acc),
+                  "transitions_sent_seen": sum(a.sent_seen for a in acc),
+                  "transitions_lost": sum(a.lost for a in acc),
+                  "sequence_gaps": sum(a.gaps for a in acc),
+                  "transitions_rejected": self.rejected}
+        values.update({f"rejected_{r}": n for r, n in self.reject_reasons.items()})
+        for i, a in self.accounts.items():
+            values.update({f"actor{i}_received": a.received, f"actor{i}_next_step": a.next_step,
+                           f"actor{i}_gaps": a.gaps, f"actor{i}_lost": a.lost,
+                           f"actor{i}_rejected": a.rejected, f"actor{i}_restarts": a.restarts})
+        return values
