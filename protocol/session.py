@@ -1,0 +1,272 @@
+"""Zenoh sessions, publishers and liveliness for every zenav role, from the run config.
+
+Findings about zenoh-python 1.10 that shape this module (each is exercised in
+tests/test_session.py):
+
+- A router runs in-process: ``zenoh.open(config)`` with ``mode: "router"`` and
+  ``listen/endpoints``; the returned Session *is* the router (it routes for as long as it
+  is open) and may also publish / subscribe. ``session.close()`` stops it.
+- A *peer* only exchanges data with peers it connects to directly (the router gossips
+  their addresses but does not forward between peers), so a peer must listen: loopback
+  ``tcp/127.0.0.1:0`` when every connect endpoint is on this host, else Zenoh's default.
+  Peers keep talking while the router is down. A *client* sends everything through the
+  router; ``open`` fails at once (ZError) if no connect endpoint answers. Both reconnect
+  by themselves when the router comes back.
+- Subscribers / queryables declared with a Python callback stay active after their
+  Python object is dropped; they end with ``undeclare()`` or ``session.close()``. A
+  liveliness token is the opposite: dropping its object undeclares it, so keep it.
+  Callbacks run on Zenoh threads: keep them short, never close a session inside one.
+- Close order: clients and peers first, the router last (else they log reconnect
+  attempts until closed). ``close()`` is idempotent and quick (milliseconds).
+
+Quality of service per key kind (see MESSAGES.md): transitions and episodes are
+reliable with BLOCK congestion control (a full queue slows the actor, nothing is lost);
+weights are reliable with DROP at DATA_HIGH priority (a slow actor must not stall the
+learner's broadcast, a newer version always follows and ``weights/latest`` answers);
+metrics are reliable, DROP, DATA_LOW. Express (no batching) is off everywhere: batching
+is what gives the throughput.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import socket
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from protocol.codec import ProtocolError
+from protocol.config import RunConfig, ZenohSection
+from protocol.keys import Keys, check_name
+
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where a router listens when neither ``listen`` nor ``zenoh.listen`` says (loopback)."""
+
+ENCODING = "application/msgpack"
+"""Zenoh encoding stamped on every zenav publication."""
+
+QOS: dict[str, dict[str, Any]] = {
+    "transitions": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        priority=zenoh.Priority.DATA),
+    "episodes": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
+                     congestion_control=zenoh.CongestionControl.BLOCK,
+                     priority=zenoh.Priority.DATA),
+    "weights": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.DATA_HIGH),
+    "metrics": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.DATA_LOW),
+}
+"""Publisher settings (keyword arguments of ``Session.declare_publisher``) per key kind."""
+
+PeerCallback = Callable[[str, "int | str"], None]
+
+
+def _section(cfg: RunConfig | ZenohSection) -> ZenohSection:
+    return cfg.zenoh if isinstance(cfg, RunConfig) else cfg
+
+
+def _is_loopback(endpoint: str) -> bool:
+    """True for ``tcp/127.0.0.1:7447``, ``tls/localhost:1``, ``tcp/[::1]:7447`` ..."""
+    address = endpoint.split("/", 1)[-1].split("?", 1)[0].split("#", 1)[0]
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
+                 listen: list[str] | None = None) -> zenoh.Config:
+    """The Zenoh configuration of one process of ``role`` (``router``, ``learner``,
+    ``actor``, ``depth``, ``recorder``, ...).
+
+    ``zenoh.config_file`` (JSON5: TLS, access control, tuning) is loaded first; on top:
+    ``mode`` (``router`` for role router, else ``zenoh.mode``), connect endpoints
+    (``zenoh.connect``; not for the router, whose router-to-router links belong in the
+    config file), listen endpoints (``listen``, else for the router ``zenoh.listen`` or
+    :data:`DEFAULT_ROUTER_ENDPOINT`, for a peer loopback when it only connects to this
+    host) and multicast scouting (``zenoh.multicast_scouting``, off by default).
+    """
+    z = _section(cfg)
+    check_name("role", role)
+    if z.config_file:
+        try:
+            conf = zenoh.Config.from_file(z.config_file)
+        except Exception as exc:  # ZError: missing file or invalid JSON5
+            raise ValueError(f"zenoh.config_file {z.config_file!r}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    mode = "router" if role == "router" else z.mode
+    conf.insert_json5("mode", json.dumps(mode))
+    if mode == "router":
+        listen = listen or z.listen or [DEFAULT_ROUTER_ENDPOINT]
+    else:
+        if z.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(z.connect)))
+        if listen is None and mode == "peer" and z.connect and all(
+                map(_is_loopback, z.connect)):
+            listen = ["tcp/127.0.0.1:0"]
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    return conf
+
+
+def open_session(cfg: RunConfig | ZenohSection, role: str,
+                 listen: list[str] | None = None) -> zenoh.Session:
+    """Open the Zenoh session of ``role``; a clear ConnectionError if it cannot."""
+    conf = zenoh_config(cfg, role, listen)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        z = _section(cfg)
+        raise ConnectionError(f"{role}: cannot open a zenoh session (mode "
+                              f"{'router' if role == 'router' else z.mode}, connect "
+                              f"{z.connect}, listen {listen}): {exc}") from None
+
+
+def start_router(listen: list[str], cfg: RunConfig | ZenohSection | None = None
+                 ) -> zenoh.Session:
+    """A Zenoh router in this process, listening on ``listen`` (e.g.
+    ``["tcp/127.0.0.1:7447"]``); it routes until the returned session is closed."""
+    return open_session(cfg if cfg is not None else ZenohSection(), "router", listen)
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` with a port that was free a moment ago (for tests / zenav up)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def declare_publisher(session: zenoh.Session, key: str, kind: str) -> zenoh.Publisher:
+    """A publisher on ``key`` with the :data:`QOS` of ``kind``."""
+    if kind not in QOS:
+        raise ValueError(f"publisher kind {kind!r} is not one of {sorted(QOS)}")
+    return session.declare_publisher(key, encoding=zenoh.Encoding(ENCODING), **QOS[kind])
+
+
+def transitions_publisher(session: zenoh.Session, keys: Keys, actor_id: int
+                          ) -> zenoh.Publisher:
+    """Reliable, blocking publisher of an actor's TransitionBatch messages."""
+    return declare_publisher(session, keys.transitions(actor_id), "transitions")
+
+
+def episodes_publisher(session: zenoh.Session, keys: Keys, actor_id: int
+                       ) -> zenoh.Publisher:
+    """Reliable, blocking publisher of an actor's EpisodeStats messages."""
+    return declare_publisher(session, keys.episodes(actor_id), "episodes")
+
+
+def weights_publisher(session: zenoh.Session, keys: Keys) -> zenoh.Publisher:
+    """Reliable, dropping, high-priority publisher of the learner's PolicyWeights."""
+    return declare_publisher(session, keys.weights, "weights")
+
+
+def metrics_publisher(session: zenoh.Session, keys: Keys, component: str
+                      ) -> zenoh.Publisher:
+    """Reliable, dropping, low-priority publisher of ``component``'s Metrics."""
+    return declare_publisher(session, keys.metrics(component), "metrics")
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
+    """Poll ``condition`` until it holds (True) or ``timeout_s`` passes (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+def wait_for_router(session: zenoh.Session, timeout_s: float) -> bool:
+    """True once the session is connected to at least one router."""
+    return wait_for(lambda: bool(session.info.routers_zid()), timeout_s)
+
+
+def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """True once at least one subscriber matches ``publisher`` (puts before that are
+    delivered to nobody)."""
+    return wait_for(lambda: publisher.matching_status.matching, timeout_s)
+
+
+def query_one(session: zenoh.Session, key: str, payload: bytes | None = None,
+              timeout_s: float = 5.0) -> bytes | None:
+    """The payload of the first successful reply to a query on ``key``; None when no
+    queryable answered within ``timeout_s``. An error reply raises RuntimeError."""
+    errors: list[str] = []
+    for reply in session.get(key, payload=payload, timeout=timeout_s):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        errors.append(reply.err.payload.to_string() if reply.err else "unknown error")
+    if errors:
+        raise RuntimeError(f"query {key}: error reply: {'; '.join(errors)}")
+    return None
+
+
+def declare_alive(session: zenoh.Session, keys: Keys, role: str, ident: int | str
+                  ) -> zenoh.LivelinessToken:
+    """This process's liveliness token ``alive/<role>/<ident>``; it disappears for every
+    watcher when the token is undeclared *or garbage-collected* (keep a reference), the
+    session closes or the process dies."""
+    return session.liveliness().declare_token(keys.alive(role, ident))
+
+
+class AliveWatcher:
+    """The set of live ``(role, id)`` liveliness tokens of a run (or of one ``role``),
+    kept current by a liveliness subscriber with history, with optional callbacks.
+
+    ``on_join(role, id)`` / ``on_leave(role, id)`` run on a Zenoh thread as tokens
+    appear and vanish (those alive at declaration are reported as joins at once); ``id``
+    is an int when it is all digits. Call :meth:`undeclare` (or close the session) to
+    stop. A liveliness *query* (``session.liveliness().get``) is not used because in
+    zenoh 1.10 it returned no replies for ~5% of the calls in peer mode here, while the
+    subscriber's history never missed a token.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str | None = None,
+                 on_join: PeerCallback | None = None,
+                 on_leave: PeerCallback | None = None) -> None:
+        self.keys, self.on_join, self.on_leave = keys, on_join, on_leave
+        self._lock = threading.Lock()
+        self._alive: set[tuple[str, int | str]] = set()
+        self._subscriber = session.liveliness().declare_subscriber(
+            keys.alive_all(role), self._handle, history=True)
+
+    def _handle(self, sample: zenoh.Sample) -> None:
+        try:
+            kind, who = self.keys.parse(str(sample.key_expr))
+        except ProtocolError:
+            return  # not a token of this run's layout
+        if kind != "alive":
+            return
+        joined = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            (self._alive.add if joined else self._alive.discard)(who)  # type: ignore[arg-type]
+        callback = self.on_join if joined else self.on_leave
+        if callback is not None:
+            callback(*who)  # type: ignore[misc]
+
+    def members(self) -> list[tuple[str, int | str]]:
+        """The ``(role, id)`` pairs alive now, sorted."""
+        with self._lock:
+            return sorted(self._alive, key=str)
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
+def watch_alive(session: zenoh.Session, keys: Keys, on_join: PeerCallback | None = None,
+                on_leave: PeerCallback | None = None, role: str | None = None
+                ) -> AliveWatcher:
+    """An :class:`AliveWatcher` calling ``on_join`` / ``on_leave`` (role, id)."""
+    return AliveWatcher(session, keys, role, on_join, on_leave)
