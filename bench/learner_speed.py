@@ -91,7 +91,8 @@ def compare(hidden: list[int], data: dict[str, np.ndarray], chunk: int, rounds: 
     The two alternate in chunks of ``chunk`` updates, so a load change on a shared
     machine hits both alike; medians drop the odd disturbed round.
     """
-    learners = {"zenav": ZenavLearner(hidden, data, device), "sb3": SB3Learner(hidden, data, device)}
+    learners = {"zenav": ZenavLearner(hidden, data, device),
+                "sb3": SB3Learner(hidden, data, device)}
     for learner in learners.values():
         learner.run(max(10, chunk // 4))  # warm-up: allocations, lazy init, caches
     rates: dict[str, list[float]] = {name: [] for name in learners}

@@ -197,7 +197,8 @@ class ReplayBuffer:
         rows = np.asarray(state["rows"], np.float32)
         ids = np.asarray(state["actor_id"], np.int64)
         versions = np.asarray(state["policy_version"], np.int64)
-        if rows.shape != (size, self.row_width) or ids.shape != (size,) or versions.shape != (size,):
+        if rows.shape != (size, self.row_width) or ids.shape != versions.shape or \
+                ids.shape != (size,):
             raise ReplayError(f"replay state arrays do not match size={size}: rows "
                               f"{rows.shape}, actor_id {ids.shape}")
         if int(state["capacity"]) == self.capacity:

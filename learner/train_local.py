@@ -69,12 +69,12 @@ def train_local(cfg: RunConfig, steps: int, progress: bool = False, *, world: st
                 obs: str = "laser", curve_every: int = 2000, eval_steps: int = 0) -> dict[str, Any]:
     """Train ``cfg.learner.algo`` for ``steps`` env steps; returns the learning curve.
 
-    Uses ``learner.threads`` torch threads while it runs. Acting: uniform random actions for the first ``actors.random_steps`` steps, then the
-    stochastic policy. Learning: updates start once the buffer holds
-    ``learner.warmup_steps`` transitions, ``learner.utd_ratio`` updates per env step,
-    minibatches of ``learner.batch_size``. With ``eval_steps > 0`` the final
-    deterministic policy and a uniform random policy are each run for ``eval_steps``
-    steps on a fresh env with the same seed.
+    Uses ``learner.threads`` torch threads while it runs. Acting: uniform random actions
+    for the first ``actors.random_steps`` steps, then the stochastic policy. Learning:
+    updates start once the buffer holds ``learner.warmup_steps`` transitions,
+    ``learner.utd_ratio`` updates per env step, minibatches of ``learner.batch_size``.
+    With ``eval_steps > 0`` the final deterministic policy and a uniform random policy
+    are each run for ``eval_steps`` steps on a fresh env with the same seed.
 
     Returns ``{"curve": [per-window dicts: step, goals_reached, collisions, timeouts,
     success_rate, episodes, mean_return, updates, learner metrics], "train": totals,

@@ -83,7 +83,8 @@ def test_spec_mismatch_is_a_clear_error(tmp_path):
                        r"checkpoint has obs_dim=6, act_dim=2; this learner has obs_dim=10"):
         load_checkpoint(path, other)
     _, wider, _ = setup("sac", hidden="[32, 32]")
-    with pytest.raises(CheckpointError, match=r"hidden: checkpoint \[16, 16\] vs learner \[32, 32\]"):
+    with pytest.raises(CheckpointError,
+                       match=r"hidden: checkpoint \[16, 16\] vs learner \[32, 32\]"):
         load_checkpoint(path, wider)
     _, ddpg, _ = setup("ddpg")
     with pytest.raises(CheckpointError, match="algo: checkpoint 'sac' vs learner 'ddpg'"):

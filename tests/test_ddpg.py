@@ -6,11 +6,11 @@ import torch
 import torch.nn.functional as F
 
 from learner.ddpg import DDPG
+from learner_reference import mlp_leaves, ref_mlp
 from protocol.config import DDPGSection
 from protocol.policy import ActionNoise
 
 OBS, ACT, B = 5, 2, 8
-ACT_FN = {"relu": F.relu, "elu": F.elu, "tanh": torch.tanh}
 
 
 def make_batch(seed: int) -> dict[str, torch.Tensor]:
@@ -22,41 +22,27 @@ def make_batch(seed: int) -> dict[str, torch.Tensor]:
             "terminated": torch.tensor([False, True] * (B // 2))}
 
 
-def leaves(net, member=0, grad=True):
-    return [(w[member].detach().clone().requires_grad_(grad),
-             b[member, 0].detach().clone().requires_grad_(grad))
-            for w, b in zip(net.weights, net.biases)]
-
-
-def mlp(layers, x, act, final):
-    for i, (w, b) in enumerate(layers):
-        x = x @ w + b
-        if i < len(layers) - 1 or final:
-            x = ACT_FN[act](x)
-    return x
-
-
 class RefDDPG:
     """DDPG the textbook way: MSE critic, -Q actor, autograd + torch.optim.Adam."""
 
     def __init__(self, agent: DDPG, cfg: DDPGSection):
         self.cfg, self.act = cfg, cfg.activation
-        self.trunk = leaves(agent.actor.trunk)
+        self.trunk = mlp_leaves(agent.actor.trunk)
         self.head = [agent.actor.head.weight.detach().clone().requires_grad_(),
                      agent.actor.head.bias.detach().clone().requires_grad_()]
-        self.trunk_t = leaves(agent.actor_target.trunk, grad=False)
+        self.trunk_t = mlp_leaves(agent.actor_target.trunk, requires_grad=False)
         self.head_t = [t.detach().clone() for t in self.head]
-        self.q = leaves(agent.critic)
-        self.q_t = leaves(agent.critic_target, grad=False)
+        self.q = mlp_leaves(agent.critic)
+        self.q_t = mlp_leaves(agent.critic_target, requires_grad=False)
         self.opt_a = torch.optim.Adam([t for wb in self.trunk for t in wb] + self.head,
                                       lr=cfg.lr_actor)
         self.opt_q = torch.optim.Adam([t for wb in self.q for t in wb], lr=cfg.lr_critic)
 
     def mu(self, trunk, head, obs):
-        return torch.tanh(mlp(trunk, obs, self.act, True) @ head[0].t() + head[1])
+        return torch.tanh(ref_mlp(trunk, obs, self.act, True) @ head[0].t() + head[1])
 
     def Q(self, layers, obs, a):
-        return mlp(layers, torch.cat([obs, a], -1), self.act, False)[:, 0]
+        return ref_mlp(layers, torch.cat([obs, a], -1), self.act, False)[:, 0]
 
     def update(self, b):
         with torch.no_grad():
@@ -107,9 +93,10 @@ def test_updates_match_the_reference_step_for_step(activation):
         batch = make_batch(10 + step)
         agent.update(batch)
         ref.update(batch)
-    pairs = list(zip(leaves(agent.critic), ref.q)) + list(zip(leaves(agent.critic_target), ref.q_t))
-    pairs += list(zip(leaves(agent.actor.trunk), ref.trunk))
-    pairs += list(zip(leaves(agent.actor_target.trunk), ref.trunk_t))
+    pairs = list(zip(mlp_leaves(agent.critic), ref.q))
+    pairs += list(zip(mlp_leaves(agent.critic_target), ref.q_t))
+    pairs += list(zip(mlp_leaves(agent.actor.trunk), ref.trunk))
+    pairs += list(zip(mlp_leaves(agent.actor_target.trunk), ref.trunk_t))
     for (w, b), (rw, rb) in pairs:
         assert torch.allclose(w, rw, atol=2e-5) and torch.allclose(b, rb, atol=2e-5)
     assert torch.allclose(agent.actor_target.head.weight, ref.head_t[0], atol=2e-5)

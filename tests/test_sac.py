@@ -10,13 +10,13 @@ import torch
 import torch.nn.functional as F
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
-from learner.networks import EnsembleCritic, SquashedGaussianActor, StackedMLP
+from learner.networks import EnsembleCritic, SquashedGaussianActor
 from learner.optim import FusedAdam
 from learner.sac import SAC
+from learner_reference import mlp_leaves, ref_mlp
 from protocol.config import SACSection
 
 OBS, ACT, B = 5, 2, 8
-ACT_FN = {"relu": F.relu, "elu": F.elu, "tanh": torch.tanh}
 
 
 def make_batch(seed: int = 0, n: int = B) -> dict[str, torch.Tensor]:
@@ -30,20 +30,6 @@ def make_batch(seed: int = 0, n: int = B) -> dict[str, torch.Tensor]:
 
 # -- an independent reference: plain tensors, autograd, torch.distributions -------------
 
-def ref_mlp(layers, x, activation, final_activation):
-    """layers: [(W (in, out), b (out,)), ...] as leaf tensors."""
-    for i, (w, b) in enumerate(layers):
-        x = x @ w + b
-        if i < len(layers) - 1 or final_activation:
-            x = ACT_FN[activation](x)
-    return x
-
-
-def mlp_leaves(net: StackedMLP, member: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    return [(w[member].clone().requires_grad_(), b[member, 0].clone().requires_grad_())
-            for w, b in zip(net.weights, net.biases)]
-
-
 class RefSAC:
     """SAC written the textbook way (Haarnoja et al.; SB3's loss forms)."""
 
@@ -53,8 +39,8 @@ class RefSAC:
         self.head = (agent.actor.head.weight.detach().clone().requires_grad_(),
                      agent.actor.head.bias.detach().clone().requires_grad_())
         self.q = [mlp_leaves(agent.critic, k) for k in range(2)]
-        self.q_target = [[(w.detach().clone(), b.detach().clone()) for w, b in
-                          mlp_leaves(agent.critic_target, k)] for k in range(2)]
+        self.q_target = [mlp_leaves(agent.critic_target, k, requires_grad=False)
+                         for k in range(2)]
         self.log_alpha = torch.tensor(math.log(cfg.alpha), requires_grad=True)
         flat = lambda layers: [t for wb in layers for t in wb]  # noqa: E731
         self.actor_params = flat(self.trunk) + list(self.head)
