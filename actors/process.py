@@ -29,7 +29,7 @@ import numpy as np
 
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import (NO_POLICY, EpisodeStats, Metrics, ProtocolError,
+from protocol.messages import (NO_POLICY, DepthRequest, EpisodeStats, Metrics, ProtocolError,
                                TransitionBatch, decode_metrics, decode_weights)
 from protocol.policy import ExportedPolicy, PolicyError
 from protocol.session import (AliveWatcher, declare_alive, episodes_publisher,
@@ -132,6 +132,11 @@ class Actor:
         self._pub = transitions_publisher(session, self.keys, actor_id)
         self._episodes = episodes_publisher(session, self.keys, actor_id)
         self._metrics = metrics_publisher(session, self.keys, f"actor-{actor_id}")
+        self._camera = None  # sampled camera frames for the recorder (camera mode)
+        if cfg.env.obs == "camera" and cfg.recorder.enabled:
+            from protocol.mcap_log.recorder import camera_publisher
+
+            self._camera = camera_publisher(session, self.keys, actor_id)
         self._token = declare_alive(session, self.keys, "actor", actor_id)
         self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
         self._acked = 0  # the learner's next expected step of ours (metrics/learner)
@@ -261,6 +266,7 @@ class Actor:
         """Act until ``stop`` is set (or ``max_steps`` env steps); flush and report."""
         self.fetch_latest(timeout_s=1.0)
         obs, info = self.env.reset(seed=self.cfg.run.seed + self.id)
+        self.stats.started = time.monotonic()  # rates count acting time only
         ep_return, ep_len, ep_goals, ep_start = 0.0, 0, 0, time.monotonic()
         last_metrics = time.monotonic()
         max_delay = self.cfg.actors.max_delay_s
@@ -271,6 +277,10 @@ class Actor:
             self._batch.add(obs, action, reward, next_obs, terminated, truncated, version,
                             (x, y, info["yaw"]), info["ranges_m"])
             self.stats.env_steps += 1
+            if (self._camera is not None
+                    and self.stats.env_steps % self.cfg.recorder.camera_every == 0):
+                self._camera.put(DepthRequest(self.id, self.stats.env_steps,
+                                              np.ascontiguousarray(info["rgb"])).encode())
             ep_return += reward
             ep_len += 1
             if info["event"] == "arrived":
@@ -308,10 +318,11 @@ class Actor:
 
     def close(self) -> None:
         for thing in (self._watcher, self._weights_sub, self._learner_metrics, self._token,
-                      self._pub,
+                      self._pub, self._camera,
                       self._episodes, self._metrics):
             try:
-                thing.undeclare()
+                if thing is not None:
+                    thing.undeclare()
             except Exception:  # already gone with a dying session: nothing to release
                 pass
         self.env.close()

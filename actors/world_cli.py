@@ -19,7 +19,7 @@ from protocol.config import load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from deploy.cli import add_config_arguments
+    from protocol.cli_args import add_config_arguments
 
     sub = parser.add_subparsers(dest="action", required=True)
     show = sub.add_parser("show", help="draw a world to a PNG file")

@@ -12,6 +12,8 @@ import importlib
 import sys
 from typing import Sequence
 
+from protocol.cli_args import add_config_arguments  # noqa: F401  (re-exported)
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("deploy.config_cli", "print the default run configuration (every key documented)"),
@@ -20,14 +22,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("deploy.commands.router", "run the deployment's Zenoh router"),
     "learner": ("deploy.commands.learner", "run the learner (replay buffer + SAC / DDPG)"),
     "actors": ("deploy.commands.actors", "run N actor processes"),
+    "record": ("protocol.mcap_log.record_cli", "record a run's Zenoh traffic to MCAP"),
+    "replay": ("protocol.mcap_log.replay_cli", "republish an MCAP recording on Zenoh"),
+    "inspect": ("protocol.mcap_log.inspect_cli",
+                "topics, counts, gaps, episodes and completeness of an MCAP log"),
+    "plot": ("protocol.mcap_log.plot_cli", "learning curves from a run's MCAP log"),
 }
-
-
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``--config FILE`` / repeatable ``--set section.key=value`` pair every role takes."""
-    parser.add_argument("--config", metavar="FILE", help="run configuration (TOML)")
-    parser.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
-                        dest="overrides", help="override one config key (repeatable)")
 
 
 def _top_help() -> str:

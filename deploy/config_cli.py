@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from deploy.cli import add_config_arguments
+from protocol.cli_args import add_config_arguments
 from protocol.config import describe, load_config
 
 

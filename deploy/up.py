@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from deploy.cli import add_config_arguments
+from protocol.cli_args import add_config_arguments
 from deploy.progress import ProgressDisplay
 from deploy.supervisor import Supervisor
 from protocol.config import RunConfig, load_config
@@ -269,7 +269,8 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
     updates = int(learner.get("updates", 0))
     with totals.lock:
         per_actor = {str(i): {k: v[k] for k in ("env_steps", "transitions_sent",
-                                                "weights_received", "policy_version")}
+                                                "weights_received", "policy_version",
+                                                "env_steps_per_s")}
                      for i, v in sorted(totals.actors.items())}
     return {
         "run": cfg.run.name, "run_dir": str(run_dir), "obs": cfg.env.obs,
@@ -284,6 +285,10 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
         "collisions": totals.total("collisions"),
         "wall_s": wall_s, "env_steps_per_s": env_steps / wall_s if wall_s else 0.0,
         "updates_per_s": updates / wall_s if wall_s else 0.0,
+        # Sum of the actors' own rates (acting time only, no start-up): the throughput
+        # of the running system, comparable across actor counts.
+        "acting_env_steps_per_s": sum(a["env_steps_per_s"] for a in per_actor.values()),
+        "learner_updates_per_s": float(learner.get("updates_per_s_mean", 0.0)),
         "actor_restarts": sum(c.restarts for c in sup.children),
         "per_actor": per_actor, "checkpoint": learner.get("checkpoint"),
     }

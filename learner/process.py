@@ -78,6 +78,7 @@ class Learner:
         self.ingest = Ingest(self.keys, self.buffer)
         self.broadcasts = 0
         self.resumed_from: str | None = None
+        self._first_update: tuple[float, int] | None = None  # (time, updates) of the first
         self._last_policy: bytes | None = None
         self._policy_lock = threading.Lock()
         if resume:
@@ -145,6 +146,8 @@ class Learner:
 
     def update(self, n: int) -> None:
         lc = self.cfg.learner
+        if self._first_update is None and n > 0:
+            self._first_update = (time.monotonic(), self.agent.updates)
         for _ in range(n):
             self.agent.update(self.buffer.sample_torch(lc.batch_size, self.agent.device))
             if self.agent.updates % lc.broadcast_every == 0:
@@ -175,10 +178,18 @@ class Learner:
             "buffer_size": len(self.buffer), "weight_versions": self.broadcasts,
             "weight_version": self.agent.updates if self.broadcasts else NO_POLICY,
             "policy_lag_updates": self.ingest.take_policy_lag(),
+            "updates_per_s_mean": self._mean_update_rate(),
             "actors_alive": len(self._watcher.members()), "final": final,
             **self.ingest.metrics()}
         values.update(self.agent.metrics())
         return values
+
+    def _mean_update_rate(self) -> float:
+        """Updates per second since this process's first update."""
+        if self._first_update is None:
+            return 0.0
+        t0, u0 = self._first_update
+        return (self.agent.updates - u0) / max(time.monotonic() - t0, 1e-9)
 
     def publish_metrics(self, values: dict[str, Any]) -> None:
         self._metrics.put(Metrics("learner", values).encode())
@@ -210,6 +221,7 @@ class Learner:
 
     def shutdown(self) -> dict[str, Any]:
         """Drain the queue, do the owed updates, checkpoint, publish final metrics."""
+        rate = self._mean_update_rate()  # before the catch-up below
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline:
             if not self.drain():
@@ -221,6 +233,7 @@ class Learner:
         policy = self.agent.export_policy(self.cfg.hash(), version=self.agent.updates)
         policy.save(self.run_dir / "policy.npz")
         final = self.metrics(0.0, final=True)
+        final["updates_per_s_mean"] = rate
         final["checkpoint"] = path.name
         self.publish_metrics(final)
         (self.run_dir / "learner.json").write_text(json.dumps(
