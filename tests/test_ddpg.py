@@ -71,6 +71,23 @@ def cfg(**kw) -> DDPGSection:
     return DDPGSection(**{**dict(hidden=[12, 12], lr_actor=3e-3, lr_critic=3e-3, tau=0.1), **kw})
 
 
+def test_critic_loss_by_hand():
+    """Zero critic weights and output bias 1 make Q = 1 everywhere; gamma 0.5,
+    r = (1, 2), terminated = (no, yes): y = (1.5, 2),
+    L_Q = ((1 - 1.5)^2 + (1 - 2)^2) / 2 = 0.625 and L_mu = -mean Q = -1."""
+    agent = DDPG(OBS, ACT, cfg(gamma=0.5, lr_actor=0.0, lr_critic=0.0))
+    agent.critic.flat.zero_()
+    agent.critic.biases[-1].fill_(1.0)
+    agent.critic_target.copy_from(agent.critic)
+    batch = {"obs": torch.randn(2, OBS), "action": torch.zeros(2, ACT),
+             "reward": torch.tensor([1.0, 2.0]), "next_obs": torch.randn(2, OBS),
+             "terminated": torch.tensor([False, True])}
+    agent.update(batch)
+    m = agent.metrics()
+    assert m["critic_loss"] == pytest.approx(0.625)
+    assert (m["actor_loss"], m["q_mean"]) == (pytest.approx(-1.0), pytest.approx(1.0))
+
+
 def test_losses_on_a_tiny_batch_match_the_reference():
     c = cfg(lr_actor=0.0, lr_critic=0.0)
     torch.manual_seed(0)

@@ -198,6 +198,27 @@ def test_fused_adam_is_torch_adam():
 
 # -- losses, updates, targets, alpha ----------------------------------------------------
 
+def test_critic_loss_by_hand():
+    """Zero critic weights and output biases 1 and 3 make Q_1 = 1, Q_2 = 3 everywhere;
+    with alpha ~ 0, gamma 0.5, r = (1, 2), terminated = (no, yes):
+    y = r + 0.5 (1 - d) min(1, 3) = (1.5, 2);
+    L_Q = 0.5 [((1-1.5)^2 + (1-2)^2) / 2 + ((3-1.5)^2 + (3-2)^2) / 2] = 1.125;
+    dQ/da = 0, so L_pi = alpha mean log pi - 1 = -1."""
+    agent = SAC(OBS, ACT, small_cfg(gamma=0.5, autotune_alpha=False, alpha=1e-12,
+                                    lr_critic=0.0, lr_actor=0.0))
+    agent.critic.flat.zero_()
+    agent.critic.biases[-1][:, 0, 0] = torch.tensor([1.0, 3.0])
+    agent.critic_target.copy_from(agent.critic)
+    batch = {"obs": torch.randn(2, OBS), "action": torch.zeros(2, ACT),
+             "reward": torch.tensor([1.0, 2.0]), "next_obs": torch.randn(2, OBS),
+             "terminated": torch.tensor([False, True])}
+    agent.update(batch)
+    m = agent.metrics()
+    assert m["critic_loss"] == pytest.approx(1.125, abs=1e-6)
+    assert m["q_mean"] == pytest.approx(2.0)
+    assert m["actor_loss"] == pytest.approx(-1.0, abs=1e-6)
+
+
 def test_losses_on_a_tiny_batch_match_the_reference():
     """lr = 0 keeps every network fixed, so each reported loss is the loss of the
     initial networks, computed independently by RefSAC with the same noise draws."""
