@@ -149,7 +149,7 @@ def check_array(where: str, value: Any, dtype: str, ndim: int) -> np.ndarray:
 
 def check_values(where: str, a: np.ndarray) -> None:
     """Float arrays must be finite; bool arrays must hold only the bytes 0 and 1."""
-    if a.dtype.kind == "f" and a.size and not np.isfinite(a).all():
+    if a.dtype.kind == "f" and np.count_nonzero(np.isfinite(a)) != a.size:  # no .all(): 2x
         raise ProtocolError(f"{where}: contains NaN or Inf")
     if a.dtype.kind == "b" and a.tobytes().translate(None, b"\x00\x01"):
         raise ProtocolError(f"{where}: bool bytes must be 0 or 1")

@@ -55,6 +55,29 @@ M = TypeVar("M", bound="Message")
 Shape = tuple["str | int", ...]
 
 
+@dataclass(frozen=True)
+class _ArrayField:
+    """One array field of a message type, with what its checks need precomputed."""
+
+    name: str
+    where: str  # "<type>.<name>", for error messages
+    dtype: np.dtype
+    code: str  # the dtype's wire string, e.g. "<f4"
+    shape: Shape
+
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    names: tuple[str, ...]
+    required: frozenset[str]  # wire keys every payload must have
+    arrays: tuple[_ArrayField, ...]
+
+
 class Message:
     """Base of all messages. Subclasses are dataclasses that declare ``TYPE``; their
     array fields in ``ARRAYS`` as name -> (dtype, symbolic shape), e.g. ``("<f4", ("N",
@@ -66,42 +89,53 @@ class Message:
     ARRAYS: ClassVar[dict[str, tuple[str, Shape]]] = {}
     DIMS: ClassVar[dict[str, tuple[int, int]]] = {}
     OPTIONAL: ClassVar[frozenset[str]] = frozenset()
-    _layout_cache: ClassVar[tuple[tuple[str, ...], frozenset[str]]]
+    _layout_cache: ClassVar[_Layout]
+
+    @classmethod
+    def _layout(cls) -> _Layout:
+        """Field names, required wire keys and array fields (computed once per class)."""
+        if "_layout_cache" not in cls.__dict__:
+            names = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[arg-type]
+            cls._layout_cache = _Layout(
+                names, frozenset(n for n in names if n not in cls.OPTIONAL) | {"v", "type"},
+                tuple(_ArrayField(n, f"{cls.TYPE}.{n}", np.dtype(d), d, shape)
+                      for n, (d, shape) in cls.ARRAYS.items()))
+        return cls._layout_cache
 
     def _check_arrays(self) -> dict[str, int]:
         """Coerce and check every array field; returns the named dimensions' sizes.
 
         Arrays that already have the exact dtype and ndim (all decoded ones) are not
-        touched; float arrays must be finite, bool arrays hold only bytes 0 / 1."""
+        copied; float arrays must be finite, bool arrays hold only bytes 0 / 1. This runs
+        on every received message: keep it to plain comparisons and one numpy pass."""
         dims: dict[str, int] = {}
-        for name, (dtype, shape) in self.ARRAYS.items():
-            a = getattr(self, name)
-            if a is None and name in self.OPTIONAL:
+        for f in self._layout().arrays:
+            a = getattr(self, f.name)
+            if a is None and f.name in self.OPTIONAL:
                 continue
-            if not (type(a) is np.ndarray and a.dtype.str == dtype and a.ndim == len(shape)):
-                a = check_array(f"{self.TYPE}.{name}", a, dtype, len(shape))
-                setattr(self, name, a)
-            for sym, size in zip(shape, a.shape):
+            if a.__class__ is not np.ndarray or a.dtype != f.dtype or a.ndim != f.ndim:
+                a = check_array(f.where, a, f.code, f.ndim)
+                setattr(self, f.name, a)
+            for sym, size in zip(f.shape, a.shape):
                 if sym.__class__ is int:
                     if size != sym:
-                        raise self._shape_error(name, a, dims)
+                        raise self._shape_error(f, a, dims)
                 elif sym in dims:
                     if dims[sym] != size:
-                        raise self._shape_error(name, a, dims)
+                        raise self._shape_error(f, a, dims)
                 else:
                     lo, hi = self.DIMS[sym]
                     if not lo <= size <= hi:
-                        raise ProtocolError(f"{self.TYPE}.{name}: {sym} = {size} is "
-                                            f"outside [{lo}, {hi}]")
+                        raise ProtocolError(f"{f.where}: {sym} = {size} is outside "
+                                            f"[{lo}, {hi}]")
                     dims[sym] = size
-            check_values(f"{self.TYPE}.{name}", a)
+            check_values(f.where, a)
         return dims
 
-    def _shape_error(self, name: str, a: np.ndarray, dims: dict[str, int]) -> ProtocolError:
-        shape = self.ARRAYS[name][1]
-        expected = ", ".join(f"{d}={dims[d]}" if d in dims else str(d) for d in shape)
-        return ProtocolError(f"{self.TYPE}.{name}: expected shape ({expected}), got "
-                             f"{a.shape}")
+    def _shape_error(self, f: _ArrayField, a: np.ndarray, dims: dict[str, int]
+                     ) -> ProtocolError:
+        expected = ", ".join(f"{d}={dims[d]}" if d in dims else str(d) for d in f.shape)
+        return ProtocolError(f"{f.where}: expected shape ({expected}), got {a.shape}")
 
     def _wire_value(self, name: str, value: Any) -> Any:
         return encode_array(value) if isinstance(value, np.ndarray) else value
@@ -109,7 +143,7 @@ class Message:
     def to_wire(self) -> dict[str, Any]:
         """The msgpack map of this message (arrays as wire maps over their buffers)."""
         wire: dict[str, Any] = {"v": PROTOCOL_VERSION, "type": self.TYPE}
-        for name in self._layout()[0]:
+        for name in self._layout().names:
             value = getattr(self, name)
             if value is not None or name not in self.OPTIONAL:
                 wire[name] = self._wire_value(name, value)
@@ -125,27 +159,16 @@ class Message:
         return value
 
     @classmethod
-    def _layout(cls) -> tuple[tuple[str, ...], frozenset[str]]:
-        """Field names and the wire keys every payload must have (cached per class)."""
-        if "_layout_cache" not in cls.__dict__:
-            names = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[arg-type]
-            required = frozenset(n for n in names if n not in cls.OPTIONAL) | {"v", "type"}
-            cls._layout_cache = (names, required)
-        return cls._layout_cache
-
-    @classmethod
     def from_wire(cls: type[M], wire: dict[str, Any]) -> M:
         """Build from an unpacked map whose ``v`` and ``type`` were already checked."""
-        names, required = cls._layout()
-        check_keys(cls.TYPE, wire, required, cls.OPTIONAL)
-        kwargs = {}
-        for name in names:
-            value = wire.get(name)
-            if value is None and name in cls.OPTIONAL:
-                continue
-            spec = cls.ARRAYS.get(name)
-            kwargs[name] = (decode_array(f"{cls.TYPE}.{name}", value, spec[0], len(spec[1]))
-                            if spec else cls._field_from_wire(name, value))
+        layout = cls._layout()
+        check_keys(cls.TYPE, wire, layout.required, cls.OPTIONAL)
+        kwargs = {name: cls._field_from_wire(name, wire[name])
+                  for name in layout.names if name not in cls.ARRAYS and name in wire}
+        for f in layout.arrays:
+            value = wire.get(f.name)
+            if value is not None or f.name not in cls.OPTIONAL:
+                kwargs[f.name] = decode_array(f.where, value, f.code, f.ndim)
         return cls(**kwargs)
 
 

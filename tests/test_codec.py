@@ -121,7 +121,7 @@ msgpack_values = st.recursive(
 def assert_same(a: Message, b: Message) -> None:
     """Field by field equality, arrays compared by dtype, shape and bytes."""
     assert type(a) is type(b)
-    for name in a._layout()[0]:
+    for name in a._layout().names:
         x, y = getattr(a, name), getattr(b, name)
         if isinstance(x, np.ndarray):
             assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
