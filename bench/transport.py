@@ -9,11 +9,10 @@ no sample of one phase leaks into another:
 - ``bare``: the publisher encodes every batch (fresh seq and time, as an actor does);
   the subscriber callback copies the payload out of Zenoh (``sample.payload.to_bytes()``)
   and counts it. The reference the target is stated against.
-- ``zenav``: the same payload stream; the callback also decodes and validates it
-  (``decode_transitions``), accounts the per-actor sequence (received, gaps, rejected)
-  and inserts into ``learner.replay.ReplayBuffer``, gathering ~1000 rows per
-  ``add_batch`` (the buffer's per-call cost is larger than a 64-row copy).
-- ``zenav_direct``: as ``zenav`` but one ``add_batch`` per message.
+- ``zenav``: the same payload stream into the learner's own ingest,
+  ``learner.ingest.Ingest.ingest(key, payload)``: key check, ``decode_transitions``
+  (full validation), per-actor sequence accounting, ``ReplayBuffer.add_batch`` into the
+  preallocated ring (learner/replay.py), one insert per message.
 - ``ceiling``: the publisher puts one pre-encoded payload over and over (no encoding);
   bare callback. The transport's own ceiling in Python, for context.
 
@@ -38,7 +37,7 @@ import numpy as np
 
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import ProtocolError, TransitionBatch, decode_transitions
+from protocol.messages import TransitionBatch
 
 OBS_DIM, ACT_DIM = 14, 2  # the paper's state and action
 
@@ -121,64 +120,8 @@ class _Phase:
         return (self.count - 1) * batch_size / max(self.t_last - self.t_first, 1e-9)
 
 
-class LearnerIngest:
-    """What the learner does per received sample: decode + validate, account the
-    per-actor sequence (received, gaps), count rejects, insert into the replay buffer.
-
-    With ``coalesce_rows`` > 0, decoded batches wait in a list and go into the buffer
-    in one ``add_batch`` once that many rows are pending (the buffer's per-call cost is
-    paid once per ~1000 rows instead of once per message); :meth:`flush` inserts the
-    rest. 0 inserts every message at once."""
-
-    def __init__(self, replay, coalesce_rows: int = 0) -> None:
-        self.replay, self.coalesce_rows = replay, coalesce_rows
-        self.next_seq: dict[int, int] = {}
-        self.received: dict[int, int] = {}
-        self.gaps = self.rejected = 0
-        self._pending: list[TransitionBatch] = []
-        self._pending_rows = 0
-
-    def __call__(self, payload: bytes) -> None:
-        try:
-            b = decode_transitions(payload)
-        except ProtocolError:
-            self.rejected += 1
-            return
-        expected = self.next_seq.get(b.actor_id, 0)
-        self.gaps += max(0, b.seq - expected)
-        self.next_seq[b.actor_id] = b.seq + 1
-        self.received[b.actor_id] = self.received.get(b.actor_id, 0) + len(b)
-        self._pending.append(b)
-        self._pending_rows += len(b)
-        if self._pending_rows >= self.coalesce_rows:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self._pending:
-            return
-        if len(self._pending) == 1:
-            b = self._pending[0]
-            self.replay.add_batch(b.obs, b.action, b.reward, b.next_obs, b.terminated,
-                                  b.actor_id, b.policy_version)
-        else:
-            cols = {name: np.concatenate([getattr(b, name) for b in self._pending])
-                    for name in ("obs", "action", "reward", "next_obs", "terminated",
-                                 "policy_version")}
-            ids = np.repeat([b.actor_id for b in self._pending],
-                            [len(b) for b in self._pending])
-            self.replay.add_batch(cols["obs"], cols["action"], cols["reward"],
-                                  cols["next_obs"], cols["terminated"], ids,
-                                  cols["policy_version"])
-        self._pending.clear()
-        self._pending_rows = 0
-
-
-PHASES = {  # name: (publisher encodes every batch, receiver's handler)
-    "bare": (True, "bare"),
-    "zenav": (True, "ingest"),
-    "zenav_direct": (True, "ingest_direct"),
-    "ceiling": (False, "bare"),
-}
+PHASES = {"bare": True, "zenav": True, "ceiling": False}
+"""Phase name -> whether the publisher encodes every batch afresh."""
 
 
 def main() -> int:
@@ -186,13 +129,12 @@ def main() -> int:
     parser.add_argument("--batch-size", type=int, default=64, help="transitions per batch")
     parser.add_argument("--batches", type=int, default=8000, help="batches per phase")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of all phases")
-    parser.add_argument("--coalesce-rows", type=int, default=1024,
-                        help="rows the ingest gathers before one replay insert")
     parser.add_argument("--mode", choices=("client", "peer"), default="client",
                         help="session mode of publisher and receiver (client: every "
                              "sample crosses the router; peer: direct after discovery)")
     args = parser.parse_args()
 
+    from learner.ingest import Ingest
     from learner.replay import ReplayBuffer
     from protocol.session import free_tcp_endpoint, open_session
 
@@ -210,25 +152,23 @@ def main() -> int:
     cfg = _config(endpoint, args.mode)
     keys = Keys(cfg.run.name)
     session = open_session(cfg, "learner")
-    ingest = {"ingest": LearnerIngest(ReplayBuffer(100_000, OBS_DIM, ACT_DIM),
-                                      args.coalesce_rows),
-              "ingest_direct": LearnerIngest(ReplayBuffer(100_000, OBS_DIM, ACT_DIM))}
+    ingest = Ingest(keys, ReplayBuffer(100_000, OBS_DIM, ACT_DIM))
     rates: dict[str, list[float]] = {name: [] for name in PHASES}
     cpu: dict[str, list[float]] = {name: [] for name in PHASES}
     publish_s = bytes_per_batch = 0.0
     try:
         key_id = 0
         for _ in range(args.rounds):
-            for name, (fresh, handler) in PHASES.items():
+            for name, fresh in PHASES.items():
                 phase = _Phase(args.batches)
-                if handler == "bare":
+                if name == "zenav":
+                    def on_sample(sample, phase=phase) -> None:
+                        payload = sample.payload.to_bytes()
+                        ingest.ingest(str(sample.key_expr), payload)
+                        phase.arrived(len(payload))
+                else:
                     def on_sample(sample, phase=phase) -> None:
                         phase.arrived(len(sample.payload.to_bytes()))
-                else:
-                    def on_sample(sample, phase=phase, ingest=ingest[handler]) -> None:
-                        payload = sample.payload.to_bytes()
-                        ingest(payload)
-                        phase.arrived(len(payload))
                 sub = session.declare_subscriber(keys.transitions(key_id), on_sample)
                 control.put(("go", key_id, args.batches, fresh))
                 status = done.get(timeout=120)
@@ -236,8 +176,6 @@ def main() -> int:
                     raise SystemExit(f"{name}: {status}, received {phase.count} of "
                                      f"{args.batches} batches")
                 sub.undeclare()
-                if handler != "bare":
-                    ingest[handler].flush()
                 rates[name].append(phase.transitions_per_s(args.batch_size))
                 cpu[name].append(phase.cpu_us_per_batch())
                 if name == "bare":
@@ -253,29 +191,26 @@ def main() -> int:
             if p.is_alive():
                 p.kill()
     best = {name: max(r) for name, r in rates.items()}
-    sent = args.rounds * args.batches * args.batch_size
+    totals = ingest.metrics()
     print(json.dumps({
         "bare_transitions_per_s": round(best["bare"]),
         "zenav_ingest_transitions_per_s": round(best["zenav"]),
         "ratio_ingest_to_bare": round(best["zenav"] / best["bare"], 3),
-        "zenav_ingest_direct_insert_transitions_per_s": round(best["zenav_direct"]),
-        "ratio_direct_insert_to_bare": round(best["zenav_direct"] / best["bare"], 3),
         "bare_preencoded_ceiling_transitions_per_s": round(best["ceiling"]),
         "ratio_ingest_to_preencoded_ceiling": round(best["zenav"] / best["ceiling"], 3),
         "actor_encode_and_put_us_per_batch": round(publish_s / args.batches * 1e6, 1),
+        "receiver_cpu_us_per_batch": {k: round(min(v), 1) for k, v in cpu.items()},
         "bytes_per_transition": round(bytes_per_batch / args.batch_size, 1),
         "batch_size": args.batch_size,
-        "coalesce_rows": args.coalesce_rows,
         "batches_per_phase": args.batches,
         "rounds": args.rounds,
         "mode": args.mode,
-        "transitions_lost": sum(sent - sum(i.received.values()) for i in ingest.values()),
-        "sequence_gaps": sum(i.gaps for i in ingest.values()),
-        "rejected": sum(i.rejected for i in ingest.values()),
-        "replay_rows_inserted": sum(i.replay.total_added for i in ingest.values()),
+        "transitions_sent": args.rounds * args.batches * args.batch_size,
+        "transitions_received": totals["transitions_received"],
+        "transitions_rejected": totals["transitions_rejected"],
+        "sequence_gaps": totals["sequence_gaps"],
         "rounds_transitions_per_s": {k: [round(x) for x in v] for k, v in rates.items()},
-        "receiver_cpu_us_per_batch": {k: round(min(v), 1) for k, v in cpu.items()},
-        "replay": "learner.replay.ReplayBuffer",
+        "ingest": "learner.ingest.Ingest into learner.replay.ReplayBuffer",
     }))
     return 0
 

@@ -64,17 +64,14 @@ class _ArrayField:
     dtype: np.dtype
     code: str  # the dtype's wire string, e.g. "<f4"
     shape: Shape
-
-
-    @property
-    def ndim(self) -> int:
-        return len(self.shape)
+    ndim: int
 
 
 @dataclass(frozen=True)
 class _Layout:
     names: tuple[str, ...]
     required: frozenset[str]  # wire keys every payload must have
+    scalars: tuple[str, ...]  # the fields that are not in ARRAYS
     arrays: tuple[_ArrayField, ...]
 
 
@@ -98,7 +95,8 @@ class Message:
             names = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[arg-type]
             cls._layout_cache = _Layout(
                 names, frozenset(n for n in names if n not in cls.OPTIONAL) | {"v", "type"},
-                tuple(_ArrayField(n, f"{cls.TYPE}.{n}", np.dtype(d), d, shape)
+                tuple(n for n in names if n not in cls.ARRAYS),
+                tuple(_ArrayField(n, f"{cls.TYPE}.{n}", np.dtype(d), d, shape, len(shape))
                       for n, (d, shape) in cls.ARRAYS.items()))
         return cls._layout_cache
 
@@ -164,7 +162,7 @@ class Message:
         layout = cls._layout()
         check_keys(cls.TYPE, wire, layout.required, cls.OPTIONAL)
         kwargs = {name: cls._field_from_wire(name, wire[name])
-                  for name in layout.names if name not in cls.ARRAYS and name in wire}
+                  for name in layout.scalars if name in wire}
         for f in layout.arrays:
             value = wire.get(f.name)
             if value is not None or f.name not in cls.OPTIONAL:

@@ -49,19 +49,16 @@ DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 ENCODING = "application/msgpack"
 """Zenoh encoding stamped on every zenav publication."""
 
+def _qos(congestion: zenoh.CongestionControl, priority: zenoh.Priority) -> dict[str, Any]:
+    return dict(reliability=zenoh.Reliability.RELIABLE, express=False,
+                congestion_control=congestion, priority=priority)
+
+
 QOS: dict[str, dict[str, Any]] = {
-    "transitions": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                        priority=zenoh.Priority.DATA),
-    "episodes": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
-                     congestion_control=zenoh.CongestionControl.BLOCK,
-                     priority=zenoh.Priority.DATA),
-    "weights": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
-                    congestion_control=zenoh.CongestionControl.DROP,
-                    priority=zenoh.Priority.DATA_HIGH),
-    "metrics": dict(reliability=zenoh.Reliability.RELIABLE, express=False,
-                    congestion_control=zenoh.CongestionControl.DROP,
-                    priority=zenoh.Priority.DATA_LOW),
+    "transitions": _qos(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA),
+    "episodes": _qos(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA),
+    "weights": _qos(zenoh.CongestionControl.DROP, zenoh.Priority.DATA_HIGH),
+    "metrics": _qos(zenoh.CongestionControl.DROP, zenoh.Priority.DATA_LOW),
 }
 """Publisher settings (keyword arguments of ``Session.declare_publisher``) per key kind."""
 
