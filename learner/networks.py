@@ -5,7 +5,7 @@ Shapes: observations ``(B, obs_dim)``, actions ``(B, act_dim)`` in ``[-1, 1]``.
 Why not plain ``nn.Sequential`` + autograd: at the paper's batch of 128 the matmuls are
 small, and on a CPU autograd's bookkeeping and the fresh gradient tensors it allocates on
 every step cost about as much as the arithmetic. :class:`StackedMLP` therefore keeps
-``n`` MLPs of equal shape as stacked weights ``(n, in, out)`` (one ``torch.baddbmm`` per
+``n`` MLPs of equal shape as stacked weights ``(n, in, out)`` (one ``torch.bmm`` per
 layer evaluates all members, e.g. both Q networks at once), stores every parameter as a
 view into one flat tensor, and back-propagates by hand, writing gradients into a
 preallocated flat buffer. The optimiser step and the Polyak update are then one kernel
@@ -102,7 +102,9 @@ class StackedMLP(nn.Module):
         acts = [h]
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
+            # bmm then an in-place bias add: baddbmm first copies the broadcast bias into
+            # a fresh (cold) output, ~10% slower at 512 wide.
+            h = torch.bmm(h, w).add_(b)
             if i < last or self.final_activation:
                 self._activate(h)
             acts.append(h)
@@ -129,7 +131,9 @@ class StackedMLP(nn.Module):
                 torch.sum(g, dim=1, keepdim=True, out=self.bias_grads[i])
             if i == 0 and not input_grad:
                 return None
-            g = torch.bmm(g, self.weights[i].transpose(1, 2))
+            w_t = self.weights[i].transpose(1, 2)
+            # a width-1 output layer (the Q value): an outer product, cheaper as a multiply
+            g = g * w_t if w_t.shape[1] == 1 else torch.bmm(g, w_t)
         return g.sum(0)
 
     @torch.no_grad()
