@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("protocol.mcap_log.inspect_cli",
                 "topics, counts, gaps, episodes and completeness of an MCAP log"),
     "plot": ("protocol.mcap_log.plot_cli", "learning curves from a run's MCAP log"),
+    "eval": ("deploy.commands.eval", "drive an evaluation world's destinations with a policy"),
 }
 
 

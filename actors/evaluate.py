@@ -1,0 +1,175 @@
+"""Evaluation as in the paper: drive an evaluation world's destinations in order.
+
+One run = reset, then act deterministically with the policy until the last destination
+is reached, a collision, or the route's time limit. Per run: finished destinations,
+final return (sum of rewards), travelling time (simulated seconds), travelling distance
+(metres) and the outcome (``done``, ``collision at destination k``, ``time-out at
+destination k``), plus the path for the plot. Runs differ by seed: the seed drives the
+laser noise (``env.laser_noise_std_m``, 1 cm unless set) and the start jitter
+(``env.start_jitter_m``, 5 cm unless set).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.config import RunConfig
+from protocol.policy import ExportedPolicy, PolicyError
+
+SHIPPED = Path(__file__).parent / "policies"
+"""Shipped policies: ``actors/policies/<name>.npz`` (+ ``<name>.json``, how it was made)."""
+
+EVAL_NOISE_STD_M = 0.01  # laser noise of the evaluation runs (1 cm, LDS-01 class)
+EVAL_START_JITTER_M = 0.05  # start position jitter between runs
+
+
+def shipped_policies() -> list[str]:
+    return sorted(p.stem for p in SHIPPED.glob("*.npz"))
+
+
+def resolve_policy(policy: str | Path) -> Path:
+    """A policy file path, or the name of a shipped policy (``laser-env2``, ...)."""
+    p = Path(policy)
+    if p.suffix == ".npz" and p.exists():
+        return p
+    shipped = SHIPPED / f"{policy}.npz"
+    if shipped.exists():
+        return shipped
+    raise PolicyError(f"policy {str(policy)!r}: no such file and no shipped policy of that "
+                      f"name (shipped: {', '.join(shipped_policies()) or 'none'})")
+
+
+@dataclass
+class RunResult:
+    """One evaluation run."""
+
+    seed: int
+    finished_destinations: int
+    destinations: int
+    final_return: float
+    travel_time_s: float
+    travel_distance_m: float
+    outcome: str
+    path: list[tuple[float, float]] = field(repr=False)
+
+    @property
+    def all_finished(self) -> bool:
+        return self.finished_destinations == self.destinations
+
+
+def run_once(env, policy: ExportedPolicy, seed: int) -> RunResult:
+    """Drive one run of ``env`` (a NavEnv on an evaluation world) with ``policy``."""
+    obs, info = env.reset(seed=seed)
+    destinations = len(env.scenario.route.destinations)
+    path = [tuple(info["position"])]
+    total = 0.0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(policy.act(obs, deterministic=True))
+        total += reward
+        path.append(tuple(info["position"]))
+        if terminated or truncated:
+            break
+    done = info["goals_reached"]
+    if done >= destinations:
+        outcome = "done"
+    elif info["event"] == "collision":
+        outcome = f"collision at destination {done + 1}"
+    else:
+        outcome = f"time-out at destination {done + 1}"
+    return RunResult(seed=seed, finished_destinations=done, destinations=destinations,
+                     final_return=total, travel_time_s=info["sim_time_s"],
+                     travel_distance_m=info["travelled_m"], outcome=outcome, path=path)
+
+
+def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
+             depth_backend: Any = None, seed: int = 0, progress: bool = False
+             ) -> tuple[dict[str, Any], list[RunResult]]:
+    """``runs`` runs of ``policy`` on ``world``; returns the JSON report and the runs."""
+    from actors.env import NavEnv
+
+    if runs < 1:
+        raise ValueError(f"runs must be at least 1, got {runs}")
+    env = NavEnv(world=world, obs=cfg.env.obs, config=cfg, depth_backend=depth_backend)
+    try:
+        if not env.scenario.is_evaluation:
+            raise ValueError(f"world {world!r} has no destination route; evaluation needs "
+                             f"an evaluation world (eval1, eval2 or a file with [route])")
+        if policy.obs_dim != env.observation_space.shape[0]:
+            raise PolicyError(f"policy expects {policy.obs_dim} observations, the env gives "
+                              f"{env.observation_space.shape[0]}")
+        results = []
+        for i in range(runs):
+            results.append(run_once(env, policy, seed + i))
+            if progress:
+                r = results[-1]
+                print(f"run {i + 1}/{runs}: {r.finished_destinations}/{r.destinations} "
+                      f"destinations, return {r.final_return:.1f}, {r.travel_time_s:.1f} s, "
+                      f"{r.travel_distance_m:.2f} m, {r.outcome}", flush=True)
+    finally:
+        env.close()
+    return report(results, world, policy, cfg), results
+
+
+def report(results: list[RunResult], world: str, policy: ExportedPolicy,
+           cfg: RunConfig) -> dict[str, Any]:
+    def mean(key: str) -> float:
+        return float(np.mean([getattr(r, key) for r in results]))
+
+    return {
+        "world": world, "obs": cfg.env.obs, "algo": policy.algo,
+        "policy_version": policy.version, "config_hash": policy.config_hash,
+        "runs": [{k: v for k, v in asdict(r).items() if k != "path"} for r in results],
+        "n_runs": len(results),
+        "finished_destinations_mean": mean("finished_destinations"),
+        "all_finished_runs": sum(r.all_finished for r in results),
+        "final_return_mean": mean("final_return"),
+        "travel_time_s_mean": mean("travel_time_s"),
+        "travel_distance_m_mean": mean("travel_distance_m"),
+        "seeds": "run i uses seed + i: laser noise "
+                 f"{cfg.env.laser_noise_std_m} m and start jitter {cfg.env.start_jitter_m} m",
+    }
+
+
+def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str = "") -> None:
+    """Top-down map with each run's path (one colour per run), collisions marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from actors.scenario import load_scenario
+    from actors.world_cli import draw_map
+
+    scn = load_scenario(world)
+    fig, ax = plt.subplots(figsize=(7, 6))
+    draw_map(ax, scn)
+    colours = plt.cm.tab10(np.arange(len(results)) % 10)
+    for r, c in zip(results, colours):
+        xy = np.asarray(r.path)
+        ax.plot(xy[:, 0], xy[:, 1], color=c, lw=1.4,
+                label=f"run {r.seed}: {r.finished_destinations}/{r.destinations}, {r.outcome}")
+        if r.outcome.startswith("collision"):
+            ax.plot(*xy[-1], marker="X", color="red", ms=12, mec="black")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), fontsize=8, ncol=1)
+    ax.set_title(title or f"{world}: {len(results)} runs")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def eval_config(cfg: RunConfig) -> RunConfig:
+    """The evaluation settings on top of a run config: sensor noise and start jitter
+    (so runs differ by seed) unless the config already sets them."""
+    if cfg.env.laser_noise_std_m == 0.0:
+        cfg.env.laser_noise_std_m = EVAL_NOISE_STD_M
+    if cfg.env.start_jitter_m == 0.0:
+        cfg.env.start_jitter_m = EVAL_START_JITTER_M
+    return cfg
+
+
+__all__ = ["RunResult", "evaluate", "run_once", "report", "plot_runs", "resolve_policy",
+           "shipped_policies", "eval_config"]

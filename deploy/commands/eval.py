@@ -1,0 +1,98 @@
+"""``zenav eval``: drive an evaluation world's 6 destinations with a trained policy.
+
+    zenav eval --policy laser-env2 --world eval1 --runs 5 --json eval.json --plot eval.png
+
+In camera mode the pseudo-laser comes from the real depth service: this command starts
+a loopback router and the service (``zenav depth``) for the evaluation, as ``zenav up``
+does, unless ``--depth oracle`` asks for the ground-truth depth row instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from protocol.cli_args import add_config_arguments
+from protocol.config import load_config
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", required=True,
+                        help="policy file (.npz) or shipped name (laser-env2, camera-env2, ...)")
+    parser.add_argument("--world", default="eval1", help="eval1, eval2 or a scenario file")
+    parser.add_argument("--runs", type=int, default=5, help="runs (seeds seed..seed+runs-1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first run")
+    parser.add_argument("--obs", choices=("laser", "camera"),
+                        help="observation source (default: the policy's training run's)")
+    parser.add_argument("--depth", choices=("service", "oracle"), default="service",
+                        help="camera mode: the depth network service, or ground-truth depth")
+    parser.add_argument("--json", metavar="FILE", help="write the report here")
+    parser.add_argument("--plot", metavar="FILE.png", help="draw the runs' paths here")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from actors.evaluate import eval_config, evaluate, plot_runs, resolve_policy
+    from protocol.policy import ExportedPolicy
+
+    path = resolve_policy(args.policy)
+    policy = ExportedPolicy.load(path)
+    cfg = eval_config(load_config(args.config, args.overrides))
+    cfg.env.obs = args.obs or _trained_obs(path) or cfg.env.obs
+    cfg.env.depth_backend = args.depth
+    print(f"evaluating {path.name} ({policy.algo}, version {policy.version}) on "
+          f"{args.world}, {cfg.env.obs} observations, {args.runs} runs", flush=True)
+    if cfg.env.obs == "camera" and args.depth == "service":
+        result, runs = _with_depth_service(cfg, policy, args)
+    else:
+        result, runs = evaluate(policy, args.world, args.runs, cfg, seed=args.seed,
+                                progress=True)
+    result["policy"] = str(args.policy)
+    text = json.dumps(result, indent=2)
+    if args.json:
+        Path(args.json).write_text(text)
+    if args.plot:
+        plot_runs(runs, args.world, args.plot,
+                  title=f"{args.policy} on {args.world} ({cfg.env.obs})")
+    print(f"finished {result['finished_destinations_mean']:.2f} destinations on average, "
+          f"{result['all_finished_runs']}/{result['n_runs']} runs all done; return "
+          f"{result['final_return_mean']:.1f}, {result['travel_time_s_mean']:.1f} s, "
+          f"{result['travel_distance_m_mean']:.2f} m")
+    return 0
+
+
+def _trained_obs(policy_path: Path) -> str | None:
+    """The obs mode recorded next to a shipped policy (``<name>.json``), if any."""
+    meta = policy_path.with_suffix(".json")
+    if meta.exists():
+        return json.loads(meta.read_text()).get("obs")
+    return None
+
+
+def _with_depth_service(cfg, policy, args):
+    """Evaluate in camera mode with the depth service running in a child process."""
+    import copy
+
+    from actors.depth_client import DepthServiceClient
+    from actors.evaluate import evaluate
+    from depth_service.service import run_depth_service
+    from deploy.supervisor import Supervisor
+    from deploy.up import _wait_for_roles
+    from protocol.session import free_tcp_endpoint, open_session, start_router
+
+    endpoint = free_tcp_endpoint()
+    child = copy.deepcopy(cfg)
+    child.zenoh.mode, child.zenoh.connect = "client", [endpoint]
+    router = start_router([endpoint], cfg)
+    session = open_session(child, "eval")
+    try:
+        with Supervisor() as sup:
+            sup.add("depth", run_depth_service, child.to_toml())
+            _wait_for_roles(session, child, sup, ["depth"])
+            backend = DepthServiceClient(session, child, 0)
+            return evaluate(policy, args.world, args.runs, child, depth_backend=backend,
+                            seed=args.seed, progress=True)
+    finally:
+        session.close()
+        router.close()
