@@ -1,19 +1,22 @@
 """Gradient updates/s of zenav's SAC vs Stable-Baselines3's SAC, plus replay rates.
 
-Both learners get the same network sizes, batch size, observation / action sizes
-(14 / 2, the paper's MDP), the same torch thread count and a replay buffer already
-filled with the same random transitions; each is warmed up, then a fixed number of
-updates (minibatch sampling included for both) is timed. Prints one JSON object.
+Both learners get the same network sizes (256x256 and 512x512x512), batch 128,
+observation / action sizes 14 / 2 (the paper's MDP), the same torch thread count and
+a replay buffer filled with the same random transitions. After a warm-up they
+alternate in short chunks of updates (minibatch sampling included for both), so load
+from other work on a shared machine hits both alike; a rate is total updates / total
+time. Also: replay insert / sample rates and the batch-1 numpy policy latency.
+Prints one JSON object.
 
     python bench/learner_speed.py               # CPU, 1 torch thread, both sizes
-    python bench/learner_speed.py --threads 2 --rounds 7 --scale 2
+    python bench/learner_speed.py --threads 2 --rounds 40 --sizes 256
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
+import os
 import time
 
 import gymnasium as gym
@@ -27,7 +30,7 @@ from protocol.policy import ExportedPolicy
 
 OBS_DIM, ACT_DIM, BATCH, FILL = 14, 2, 128, 20_000
 SIZES = {"256": [256, 256], "512": [512, 512, 512]}
-CHUNK = {"256": 100, "512": 25}  # updates per timed chunk: about half a second each
+CHUNK = {"256": 25, "512": 6}  # updates per timed chunk: 0.1-0.2 s each
 
 
 def random_transitions(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -85,25 +88,21 @@ class SB3Learner:
 
 
 def compare(hidden: list[int], data: dict[str, np.ndarray], chunk: int, rounds: int,
-            device: str) -> tuple[float, float, float]:
-    """Median updates/s of zenav and SB3, and the median of per-round ratios.
-
-    The two alternate in chunks of ``chunk`` updates, so a load change on a shared
-    machine hits both alike; medians drop the odd disturbed round.
-    """
+            device: str) -> tuple[float, float]:
+    """Updates/s of zenav and SB3: total updates / total time over ``rounds`` rounds in
+    which the two alternate in chunks of ``chunk`` updates (a fraction of a second), so
+    load changes on a shared machine hit both alike."""
     learners = {"zenav": ZenavLearner(hidden, data, device),
                 "sb3": SB3Learner(hidden, data, device)}
     for learner in learners.values():
-        learner.run(max(10, chunk // 4))  # warm-up: allocations, lazy init, caches
-    rates: dict[str, list[float]] = {name: [] for name in learners}
+        learner.run(max(10, 2 * chunk))  # warm-up: allocations, lazy init, caches
+    seconds = dict.fromkeys(learners, 0.0)
     for _ in range(rounds):
         for name, learner in learners.items():
             t0 = time.perf_counter()
             learner.run(chunk)
-            rates[name].append(chunk / (time.perf_counter() - t0))
-    ratios = [z / s for z, s in zip(rates["zenav"], rates["sb3"])]
-    return (statistics.median(rates["zenav"]), statistics.median(rates["sb3"]),
-            statistics.median(ratios))
+            seconds[name] += time.perf_counter() - t0
+    return rounds * chunk / seconds["zenav"], rounds * chunk / seconds["sb3"]
 
 
 def replay_rates(rng: np.random.Generator) -> dict[str, float]:
@@ -139,7 +138,7 @@ def policy_act_us(rng: np.random.Generator) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1, help="torch threads for both learners")
-    ap.add_argument("--rounds", type=int, default=5, help="alternating timed rounds per size")
+    ap.add_argument("--rounds", type=int, default=24, help="alternating timed rounds per size")
     ap.add_argument("--scale", type=float, default=1.0, help="multiply the chunk sizes")
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     ap.add_argument("--sizes", default="256,512", help="comma list of: 256, 512")
@@ -152,12 +151,13 @@ def main() -> None:
                                          "device": args.device, "rounds": args.rounds}
     for size in args.sizes.split(","):
         chunk = max(1, round(CHUNK[size] * args.scale))
-        zen, sb3, ratio = compare(SIZES[size], data, chunk, args.rounds, args.device)
+        zen, sb3 = compare(SIZES[size], data, chunk, args.rounds, args.device)
         out[f"zenav_sac_{size}_updates_per_s"] = round(zen, 1)
         out[f"sb3_sac_{size}_updates_per_s"] = round(sb3, 1)
-        out[f"ratio_sac_{size}_zenav_to_sb3"] = round(ratio, 3)
+        out[f"ratio_sac_{size}_zenav_to_sb3"] = round(zen / sb3, 3)
     out.update({k: round(v) for k, v in replay_rates(rng).items()})
     out["policy_act_batch1_us"] = round(policy_act_us(rng), 1)
+    out["loadavg_1min"] = os.getloadavg()[0]  # other work on a shared machine
     print(json.dumps(out))
 
 
