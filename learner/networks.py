@@ -10,7 +10,7 @@ layer evaluates all members, e.g. both Q networks at once), stores every paramet
 view into one flat tensor, and back-propagates by hand, writing gradients into a
 preallocated flat buffer. The optimiser step and the Polyak update are then one kernel
 each. Only the small actor heads and the tanh-Gaussian use autograd. ``tests/test_sac.py``
-checks every gradient against autograd on an ``nn.Linear`` reference.
+checks every gradient against autograd on a plain-tensor reference.
 
 Every layer is initialised like ``nn.Linear`` (uniform in ``+-1/sqrt(fan_in)``), as in
 Stable-Baselines3 and CleanRL.
