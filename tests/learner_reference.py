@@ -22,3 +22,18 @@ def mlp_leaves(net, member=0, requires_grad=True):
     return [(w[member].detach().clone().requires_grad_(requires_grad),
              b[member, 0].detach().clone().requires_grad_(requires_grad))
             for w, b in zip(net.weights, net.biases)]
+
+
+def make_critic_constant(agent, values):
+    """Zero the critic's weights and set member k's output bias to values[k], so
+    Q_k(s, a) = values[k] everywhere (targets too): losses become hand-computable."""
+    agent.critic.flat.zero_()
+    agent.critic.biases[-1][:, 0, 0] = torch.tensor(values)
+    agent.critic_target.copy_from(agent.critic)
+
+
+def hand_batch(obs_dim, act_dim):
+    """Two transitions: rewards 1 and 2, the second terminal."""
+    return {"obs": torch.randn(2, obs_dim), "action": torch.zeros(2, act_dim),
+            "reward": torch.tensor([1.0, 2.0]), "next_obs": torch.randn(2, obs_dim),
+            "terminated": torch.tensor([False, True])}

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from learner.ddpg import DDPG
-from learner_reference import mlp_leaves, ref_mlp
+from learner_reference import hand_batch, make_critic_constant, mlp_leaves, ref_mlp
 from protocol.config import DDPGSection
 from protocol.policy import ActionNoise
 
@@ -76,13 +76,8 @@ def test_critic_loss_by_hand():
     r = (1, 2), terminated = (no, yes): y = (1.5, 2),
     L_Q = ((1 - 1.5)^2 + (1 - 2)^2) / 2 = 0.625 and L_mu = -mean Q = -1."""
     agent = DDPG(OBS, ACT, cfg(gamma=0.5, lr_actor=0.0, lr_critic=0.0))
-    agent.critic.flat.zero_()
-    agent.critic.biases[-1].fill_(1.0)
-    agent.critic_target.copy_from(agent.critic)
-    batch = {"obs": torch.randn(2, OBS), "action": torch.zeros(2, ACT),
-             "reward": torch.tensor([1.0, 2.0]), "next_obs": torch.randn(2, OBS),
-             "terminated": torch.tensor([False, True])}
-    agent.update(batch)
+    make_critic_constant(agent, [1.0])
+    agent.update(hand_batch(OBS, ACT))
     m = agent.metrics()
     assert m["critic_loss"] == pytest.approx(0.625)
     assert (m["actor_loss"], m["q_mean"]) == (pytest.approx(-1.0), pytest.approx(1.0))

@@ -13,7 +13,7 @@ from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from learner.networks import EnsembleCritic, SquashedGaussianActor
 from learner.optim import FusedAdam
 from learner.sac import SAC
-from learner_reference import mlp_leaves, ref_mlp
+from learner_reference import hand_batch, make_critic_constant, mlp_leaves, ref_mlp
 from protocol.config import SACSection
 
 OBS, ACT, B = 5, 2, 8
@@ -206,13 +206,8 @@ def test_critic_loss_by_hand():
     dQ/da = 0, so L_pi = alpha mean log pi - 1 = -1."""
     agent = SAC(OBS, ACT, small_cfg(gamma=0.5, autotune_alpha=False, alpha=1e-12,
                                     lr_critic=0.0, lr_actor=0.0))
-    agent.critic.flat.zero_()
-    agent.critic.biases[-1][:, 0, 0] = torch.tensor([1.0, 3.0])
-    agent.critic_target.copy_from(agent.critic)
-    batch = {"obs": torch.randn(2, OBS), "action": torch.zeros(2, ACT),
-             "reward": torch.tensor([1.0, 2.0]), "next_obs": torch.randn(2, OBS),
-             "terminated": torch.tensor([False, True])}
-    agent.update(batch)
+    make_critic_constant(agent, [1.0, 3.0])
+    agent.update(hand_batch(OBS, ACT))
     m = agent.metrics()
     assert m["critic_loss"] == pytest.approx(1.125, abs=1e-6)
     assert m["q_mean"] == pytest.approx(2.0)
