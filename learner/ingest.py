@@ -6,6 +6,11 @@ number ``seq`` and the actor's step counter ``first_step`` of their first row. A
 in ``seq`` is a gap (``first_step`` says how many transitions it held); ``seq`` back
 at 0 is a restarted actor (a new stream); any other step back is stale and rejected.
 A rejected payload is counted by reason and never reaches the buffer.
+
+At most :data:`MAX_ACTOR_ACCOUNTS` actor ids are accounted for; batches of further ids
+are rejected (``too_many_actors``). That bounds the learner's memory against a flood of
+made-up ids and keeps ``metrics/learner`` (six figures per actor) under the codec's map
+limit.
 """
 
 from __future__ import annotations
@@ -19,6 +24,12 @@ from protocol.keys import Keys
 from protocol.messages import NO_POLICY, ProtocolError, decode_transitions
 
 log = logging.getLogger("zenav.learner")
+
+RECORDER_ONLY = ("pose", "ranges_m")  # batch columns for the recorder, unread here
+
+MAX_ACTOR_ACCOUNTS = 512
+"""Distinct actor ids one learner accounts for (6 metrics each: 512 x 6 + totals fits
+the 4096-entry map limit of a Metrics message)."""
 
 
 @dataclass
@@ -51,12 +62,13 @@ class Ingest:
         self.rejected = 0
         self._lag_sum = 0.0
         self._lag_rows = 0
+        self._parsed_keys: dict[str, tuple] = {}  # key expression -> Keys.parse result
 
     def reject(self, actor_id: int | None, reason: str, detail: str) -> None:
         self.rejected += 1
         self.reject_reasons[reason] += 1
-        if actor_id is not None:
-            self.accounts.setdefault(actor_id, ActorAccount()).rejected += 1
+        if actor_id in self.accounts:  # never a new account for a rejected batch
+            self.accounts[actor_id].rejected += 1
         if self.reject_reasons[reason] <= 3 or self.reject_reasons[reason] % 1000 == 0:
             log.warning("rejected a transition batch (%s, %d so far): %s", reason,
                         self.reject_reasons[reason], detail)
@@ -65,14 +77,19 @@ class Ingest:
         """Validate one ``transitions/<id>`` payload and insert it; returns rows added
         (0 when rejected: counted, logged, buffer untouched). ``updates`` is the
         learner's update count now, for the policy lag of the rows."""
-        try:
-            kind, key_id = self.keys.parse(key)
-        except ProtocolError as exc:
-            self.reject(None, "bad_key", str(exc))
-            return 0
+        parsed = self._parsed_keys.get(key)
+        if parsed is None:
+            try:
+                parsed = self.keys.parse(key)
+            except ProtocolError as exc:
+                self.reject(None, "bad_key", str(exc))
+                return 0
+            if len(self._parsed_keys) < MAX_ACTOR_ACCOUNTS:
+                self._parsed_keys[key] = parsed
+        kind, key_id = parsed
         key_id = key_id if isinstance(key_id, int) else None
         try:
-            msg = decode_transitions(payload)
+            msg = decode_transitions(payload, omit=RECORDER_ONLY)
         except ProtocolError as exc:
             self.reject(key_id, "malformed", str(exc))
             return 0
@@ -80,7 +97,13 @@ class Ingest:
             self.reject(key_id, "actor_id_mismatch",
                          f"batch of actor {msg.actor_id} on key {key}")
             return 0
-        acct = self.accounts.setdefault(msg.actor_id, ActorAccount())
+        acct = self.accounts.get(msg.actor_id)
+        if acct is None:
+            if len(self.accounts) >= MAX_ACTOR_ACCOUNTS:
+                self.reject(None, "too_many_actors",
+                            f"actor {msg.actor_id}: already {len(self.accounts)} actor ids")
+                return 0
+            acct = self.accounts[msg.actor_id] = ActorAccount()
         n = len(msg)
         if msg.seq < acct.next_seq and msg.seq != 0:
             self.reject(msg.actor_id, "stale_seq",
@@ -88,7 +111,8 @@ class Ingest:
             return 0
         try:
             self.buffer.add_batch(msg.obs, msg.action, msg.reward, msg.next_obs,
-                                  msg.terminated, msg.actor_id, msg.policy_version)
+                                  msg.terminated, msg.actor_id, msg.policy_version,
+                                  checked=True)
         except ReplayError as exc:
             self.reject(msg.actor_id, "invalid_values", str(exc))
             return 0

@@ -56,7 +56,8 @@ class ReplayBuffer:
 
     def add_batch(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
                   next_obs: np.ndarray, terminated: np.ndarray,
-                  actor_id: int | np.ndarray, policy_version: int | np.ndarray) -> int:
+                  actor_id: int | np.ndarray, policy_version: int | np.ndarray,
+                  checked: bool = False) -> int:
         """Append ``N`` transitions; returns ``N``.
 
         ``obs, next_obs``: float32 ``(N, obs_dim)``; ``action``: float32 ``(N, act_dim)``
@@ -65,8 +66,16 @@ class ReplayBuffer:
         Everything is checked before anything is written: on a :class:`ReplayError`
         (naming the field) the buffer is unchanged. If ``N > capacity`` only the last
         ``capacity`` transitions are kept.
+
+        ``checked=True``: the arrays come from a decoded :class:`protocol.messages.
+        TransitionBatch`, whose codec already guarantees dtypes, consistent shapes and
+        finite values; only the sizes against this buffer and the action range are
+        checked then (the learner's ingest hot path).
         """
-        n = self._validate(obs, action, reward, next_obs, terminated)
+        if checked:
+            n = self._validate_decoded(obs, action, reward)
+        else:
+            n = self._validate(obs, action, reward, next_obs, terminated)
         ids = self._int_column("actor_id", actor_id, n)
         versions = self._int_column("policy_version", policy_version, n)
         if n == 0:
@@ -115,8 +124,20 @@ class ReplayBuffer:
                               f"{float(np.abs(action).max()):.4g}")
         return n
 
+    def _validate_decoded(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray) -> int:
+        n = reward.shape[0]
+        if obs.shape[1] != self.obs_dim or action.shape[1] != self.act_dim:
+            raise ReplayError(f"obs / action: expected {self.obs_dim} / {self.act_dim} "
+                              f"columns, got {obs.shape[1]} / {action.shape[1]}")
+        if n and max(action.max(), -action.min()) > 1.0 + 1e-6:
+            raise ReplayError(f"action: values must lie in [-1, 1], got max |a| = "
+                              f"{float(np.abs(action).max()):.4g}")
+        return n
+
     @staticmethod
     def _int_column(name: str, value: int | np.ndarray, n: int) -> np.ndarray:
+        if value.__class__ is np.ndarray and value.dtype == np.int64 and value.shape == (n,):
+            return value  # the common case (decoded batches): no checks beyond these
         if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
             return np.full(n, int(value), np.int64)
         if (isinstance(value, np.ndarray) and np.issubdtype(value.dtype, np.integer)

@@ -474,9 +474,23 @@ def _decode_as(cls: type[M], payload: bytes | bytearray | memoryview, max_bytes:
 
 
 def decode_transitions(payload: bytes | bytearray | memoryview,
-                       max_bytes: int = MAX_PAYLOAD_BYTES) -> TransitionBatch:
-    """A :class:`TransitionBatch` (any other message type is a ProtocolError)."""
-    return _decode_as(TransitionBatch, payload, max_bytes)
+                       max_bytes: int = MAX_PAYLOAD_BYTES, omit: tuple[str, ...] = ()
+                       ) -> TransitionBatch:
+    """A :class:`TransitionBatch` (any other message type is a ProtocolError).
+
+    ``omit`` names optional columns (``pose``, ``ranges_m``) the caller does not use:
+    they are dropped unread (None in the result), which saves their validation (the
+    learner's ingest hot path; the recorder reads them)."""
+    if not omit:
+        return _decode_as(TransitionBatch, payload, max_bytes)
+    wire = unpack(payload, max_bytes)
+    if _message_class(wire) is not TransitionBatch:
+        return _decode_as(TransitionBatch, payload, max_bytes)  # raises the usual error
+    for name in omit:
+        if name not in TransitionBatch.OPTIONAL:
+            raise ValueError(f"omit: {name!r} is not an optional column of transitions")
+        wire.pop(name, None)
+    return TransitionBatch.from_wire(wire)
 
 
 def decode_weights(payload: bytes | bytearray | memoryview,
