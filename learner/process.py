@@ -14,12 +14,21 @@ Loop, top to bottom (:meth:`Learner.run`):
 
 A message that fails validation is counted (per actor and per reason), logged once in a
 while, and never reaches the replay buffer.
+
+Restarts: a learner started on a run directory resumes from the newest checkpoint there
+(networks, targets, optimisers, alpha, update count, replay buffer, per-actor accounts)
+and broadcasts its weights at once. Its metrics carry ``incarnation`` (microseconds
+since the epoch at start) so actors can tell a restarted learner from the one they knew:
+its weight versions and delivery receipts start again from the checkpoint's counts.
+Transitions received after the last checkpoint died with the old process; the actors'
+next batches show them as a sequence gap (``transitions_lost``).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -29,6 +38,7 @@ from typing import Any
 import torch
 import zenoh
 
+from learner import make_agent
 from learner.agent import Agent
 from learner.checkpoint import (checkpoint_path, latest_checkpoint, load_checkpoint,
                                 prune_checkpoints, save_checkpoint)
@@ -37,8 +47,8 @@ from learner.replay import ReplayBuffer, ReplayError
 from protocol.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import NO_POLICY, Metrics, PolicyWeights
-from protocol.session import (AliveWatcher, declare_alive, metrics_publisher,
-                              weights_publisher)
+from protocol.session import (ROUTER_WAIT_S, AliveWatcher, declare_alive,
+                              metrics_publisher, weights_publisher)
 from protocol.spaces import ACT_DIM, obs_dim
 
 log = logging.getLogger("zenav.learner")
@@ -47,18 +57,6 @@ METRICS_PERIOD_S = 0.5  # also the actors' delivery receipts: keep it short
 FIFO_CAPACITY = 8  # batches queued between Zenoh and the main loop: small, so a
 # learner that stops draining (rate limiter) holds the actors back quickly
 UPDATES_PER_TURN = 16  # updates between two drains of the FIFO (keeps ingest latency low)
-KEEP_CHECKPOINTS = 2
-
-
-def make_agent(cfg: RunConfig, obs_size: int, act_size: int = ACT_DIM) -> Agent:
-    """The configured algorithm (``learner.algo``) on ``learner.device``."""
-    if cfg.learner.algo == "sac":
-        from learner.sac import SAC
-
-        return SAC(obs_size, act_size, cfg.sac, cfg.learner.device)
-    from learner.ddpg import DDPG
-
-    return DDPG(obs_size, act_size, cfg.ddpg, cfg.learner.device)
 
 
 class Learner:
@@ -73,11 +71,13 @@ class Learner:
         torch.set_num_threads(lc.threads)
         torch.manual_seed(cfg.run.seed)
         self.obs_dim = obs_dim(cfg)
-        self.agent = make_agent(cfg, self.obs_dim)
+        self.agent: Agent = make_agent(cfg, self.obs_dim, ACT_DIM)
         self.buffer = ReplayBuffer(lc.replay_capacity, self.obs_dim, ACT_DIM, seed=cfg.run.seed)
         self.ingest = Ingest(self.keys, self.buffer)
         self.broadcasts = 0
+        self.incarnation = time.time_ns() // 1000  # tells actors this is a new process
         self.resumed_from: str | None = None
+        self.resumed_updates = 0
         self._first_update: tuple[float, int] | None = None  # (time, updates) of the first
         self._last_policy: bytes | None = None
         self._policy_lock = threading.Lock()
@@ -94,6 +94,8 @@ class Learner:
             session, self.keys, "actor",
             on_join=lambda role, i: log.info("actor %s joined", i),
             on_leave=lambda role, i: log.info("actor %s left", i))
+        if self.resumed_from is not None and self.agent.updates > 0:
+            self.broadcast()  # actors holding older weights switch to ours at once
 
     # -- state --------------------------------------------------------------------------
 
@@ -110,6 +112,7 @@ class Learner:
         self.ingest.restore(state["counters"])
         self.broadcasts = int(state["counters"].get("broadcasts", 0))
         self.resumed_from = str(path)
+        self.resumed_updates = self.agent.updates
         log.info("resumed from %s: %d updates, %d transitions in the buffer",
                  path.name, self.agent.updates, len(self.buffer))
 
@@ -118,7 +121,7 @@ class Learner:
         path = save_checkpoint(checkpoint_path(self.run_dir, self.agent.updates), self.agent,
                                self.buffer if self.cfg.learner.save_replay else None,
                                self.counters(), self.cfg)
-        prune_checkpoints(self.run_dir, KEEP_CHECKPOINTS)
+        prune_checkpoints(self.run_dir, self.cfg.learner.keep_checkpoints)
         return path
 
     # -- ingest -------------------------------------------------------------------------
@@ -180,6 +183,8 @@ class Learner:
             "policy_lag_updates": self.ingest.take_policy_lag(),
             "updates_per_s_mean": self._mean_update_rate(),
             "actors_alive": len(self._watcher.members()), "final": final,
+            "incarnation": self.incarnation, "pid": os.getpid(),
+            "resumed_updates": self.resumed_updates,
             **self.ingest.metrics()}
         values.update(self.agent.metrics())
         return values
@@ -261,7 +266,7 @@ def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False) -> 
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, (lambda *_: stop.set()) if handle_sigint else signal.SIG_IGN)
     Path(run_dir).mkdir(parents=True, exist_ok=True)
-    session = open_session(cfg, "learner")
+    session = open_session(cfg, "learner", wait_s=ROUTER_WAIT_S)
     learner = None
     try:
         learner = Learner(cfg, session, run_dir)
@@ -292,4 +297,4 @@ def warm_start(learner: Learner, path: str) -> int:
     return added
 
 
-__all__ = ["Learner", "make_agent", "run_learner", "warm_start"]
+__all__ = ["Learner", "run_learner", "warm_start"]
