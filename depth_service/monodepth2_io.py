@@ -22,6 +22,10 @@ as extra non-tensor entries (monodepth2 filters such entries out).
 zenav checkpoint: one ``torch.save`` file of plain values and tensors (loadable with
 ``weights_only=True``): format tag, variant, input size, width multiplier, scale,
 min / max depth, the DepthNet state dict and a caller's ``meta`` dict.
+
+Shipped default: :data:`SHIPPED_WEIGHTS` (``depth_service/weights/small.pt``, the
+"small" variant trained by ``zenav depth-train``; its README records how);
+:func:`load_configured_model` picks it when ``depth.weights`` is empty.
 """
 
 from __future__ import annotations
@@ -35,11 +39,13 @@ import torch
 from depth_service.decoder import DECODER_CHANNELS
 from depth_service.model import DepthNet, VARIANTS, build_depth_net
 from depth_service.resnet import RESNET18_CHANNELS
+from protocol.config import DepthSection
 
 ENCODER_FILE, DECODER_FILE = "encoder.pth", "depth.pth"
 STEREO_SCALE_FACTOR = 5.4  # monodepth2's evaluate_depth.py
 IMAGENET_CLASSES = 1000
 CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "zenav-depth", 1
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small.pt"
 
 
 class WeightsError(ValueError):
@@ -197,3 +203,22 @@ def load_depth_weights(path: str | Path) -> DepthNet:
     if path.is_dir():
         return load_monodepth2(path)
     return load_depth_checkpoint(path)[0]
+
+
+def load_configured_model(depth: DepthSection) -> DepthNet:
+    """The network of a run's ``[depth]`` section, in eval mode on the CPU.
+
+    ``depth.weights`` (a monodepth2 folder or a zenav checkpoint, see
+    :func:`load_depth_weights`) when set; otherwise the shipped checkpoint
+    :data:`SHIPPED_WEIGHTS`, which is the "small" variant, so ``depth.model`` must be
+    "small" then (random weights would give meaningless ranges).
+    """
+    if depth.weights:
+        return load_depth_weights(depth.weights)
+    if depth.model != "small":
+        raise WeightsError(f"depth.model={depth.model!r} has no shipped weights; set "
+                           "depth.weights to a monodepth2 folder or a zenav checkpoint")
+    if not SHIPPED_WEIGHTS.is_file():
+        raise WeightsError(f"{SHIPPED_WEIGHTS}: the shipped depth checkpoint is missing; "
+                           "train one with `zenav depth-train` or set depth.weights")
+    return load_depth_checkpoint(SHIPPED_WEIGHTS)[0]

@@ -27,7 +27,7 @@ from depth_service.losses import (depth_metrics, range_metrics, supervised_depth
 from depth_service.model import (VARIANTS, DepthNet, build_depth_net, disp_to_depth,
                                  predict_depth, resize_disparity, rgb_to_input)
 from depth_service.monodepth2_io import load_depth_weights
-from protocol.camera import depth_to_ranges
+from protocol.camera import depth_to_ranges, middle_rows
 
 _GRAY = (0.299, 0.587, 0.114)  # ITU-R 601 luma, as torchvision's rgb_to_grayscale
 _RGB_TO_YIQ = torch.tensor([[0.299, 0.587, 0.114],
@@ -117,7 +117,8 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
                 lr: float = 1e-4, lr_schedule: str = "cosine",
                 input_size: tuple[int, int] | None = None, init_weights: str | None = None, augment: bool = True,
                 progress: bool = True, seed: int = 0, val_fraction: float = 0.1,
-                min_depth: float = 0.1, max_depth: float = 100.0,
+                val: tuple[np.ndarray, np.ndarray] | None = None, band_weight: float = 0.0,
+                band_rows: int = 8, min_depth: float = 0.1, max_depth: float = 100.0,
                 device: torch.device | str = "cpu") -> tuple[DepthNet, dict[str, Any]]:
     """Train (or fine-tune) a depth network on simulator frames.
 
@@ -136,6 +137,10 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
         augment: flip + colour jitter. progress: show a rich progress bar.
         seed: seeds weight init, batch sampling, augmentation and the val split.
         val_fraction: share of frames held out for the scale fit and val metrics.
+        val: explicit held-out (rgb, depth) frames for the scale fit and val metrics
+            instead of a ``val_fraction`` split (then every given frame trains).
+        band_weight, band_rows: the loss over the ``band_rows`` rows around the middle
+            row (what the pseudo-laser samples) is added with this weight (0: off).
         min_depth, max_depth: disp_to_depth limits (metres) and the loss's valid range.
 
     Returns:
@@ -149,12 +154,17 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     rng = np.random.default_rng(seed)
     order = rng.permutation(len(frames_rgb))
-    n_val = int(round(val_fraction * len(order))) if len(order) > 1 else 0
+    n_val = int(round(val_fraction * len(order))) if len(order) > 1 and val is None else 0
     val_idx, train_idx = np.sort(order[:n_val]), np.sort(order[n_val:])
+    if val is not None:
+        _check_dataset(*val)
+    val_rgb, val_depth = val if val is not None else (frames_rgb[val_idx], frames_depth[val_idx])
     if epochs is not None:
         steps = max(1, math.ceil(epochs * len(train_idx) / batch))
     if steps < 1 or batch < 1:
         raise ValueError(f"steps and batch must be >= 1, got {steps}, {batch}")
+    if band_weight < 0:
+        raise ValueError(f"band_weight must be >= 0, got {band_weight}")
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -168,6 +178,16 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
     sched = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=steps)
              if lr_schedule == "cosine" else None)
     h, w = frames_depth.shape[1:]
+    band = middle_rows(h, band_rows)
+
+    def scale_loss(disp: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        pred = disp_to_depth(resize_disparity(disp, h, w), min_depth, max_depth)[1]
+        loss = supervised_depth_loss(pred, gt, mask)[0]
+        if band_weight:
+            loss = loss + band_weight * supervised_depth_loss(
+                pred[..., band, :], gt[..., band, :], mask[..., band, :])[0]
+        return loss
+
     losses: list[float] = []
     t0 = time.perf_counter()
     bar = Progress(*Progress.get_default_columns(), TextColumn("loss {task.fields[loss]:.4f}"),
@@ -182,10 +202,8 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
                 x, gt = random_flip(x, gt, gen)
                 x = colour_jitter(x, gen)
             mask = valid_depth_mask(gt, min_depth, max_depth)
-            loss = torch.stack([
-                supervised_depth_loss(disp_to_depth(resize_disparity(d, h, w), min_depth,
-                                                    max_depth)[1], gt, mask)[0]
-                for d in model.forward_all_scales(x)]).mean()
+            loss = torch.stack([scale_loss(d, gt, mask)
+                                for d in model.forward_all_scales(x)]).mean()
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
@@ -196,14 +214,16 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
     train_s = time.perf_counter() - t0
     model.eval()
 
-    scale_frames = val_idx if len(val_idx) else train_idx
-    model.scale = fit_scale(model, frames_rgb[scale_frames], frames_depth[scale_frames],
-                            device=device)
+    n_val = len(val_rgb)
+    scale_rgb, scale_depth = ((val_rgb, val_depth) if n_val
+                              else (frames_rgb[train_idx], frames_depth[train_idx]))
+    model.scale = fit_scale(model, scale_rgb, scale_depth, device=device)
     window = max(1, steps // 10)
     report: dict[str, Any] = {
         "variant": model.variant, "init_weights": init_weights, "seed": seed, "steps": steps,
         "batch": batch, "lr": lr, "lr_schedule": lr_schedule, "augment": augment,
-        "n_train": int(len(train_idx)), "n_val": int(len(val_idx)),
+        "band_weight": band_weight, "band_rows": band_rows,
+        "n_train": int(len(train_idx)), "n_val": int(n_val),
         "frame_size": [int(h), int(w)], "input_size": [model.height, model.width],
         "min_depth": min_depth, "max_depth": max_depth,
         "train_s": train_s, "steps_per_s": steps / train_s,
@@ -212,9 +232,9 @@ def train_depth(frames_rgb: np.ndarray, frames_depth: np.ndarray, variant: str =
         "loss_curve": [float(v) for v in losses[::max(1, steps // 100)]],
         "scale": model.scale, "parameters": model.describe()["parameters"],
     }
-    if len(val_idx):
-        pred = predict_depth(model, frames_rgb[val_idx], device=device)
-        report["val"] = depth_metrics(pred, frames_depth[val_idx], min_depth, max_depth)
+    if n_val:
+        pred = predict_depth(model, val_rgb, device=device)
+        report["val"] = depth_metrics(pred, val_depth, min_depth, max_depth)
     return model, report
 
 

@@ -155,7 +155,7 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
         name = str(data["world_names"][data["world"][i]])
         true_depth = np.where(np.isfinite(data["depth"][i]), data["depth"][i], np.nan)
         ax[0].imshow(data["rgb"][i])
-        im = ax[1].imshow(1.0 / pred[r], cmap="magma", vmin=0, vmax=2.0)
+        im = ax[1].imshow(1.0 / pred[r], cmap="magma", vmin=0, vmax=3.0)
         fig.colorbar(im, ax=ax[1], fraction=0.035, label="1/m")
         im = ax[2].imshow(true_depth, cmap="viridis", vmin=0, vmax=8)
         fig.colorbar(im, ax=ax[2], fraction=0.035, label="m")
@@ -167,17 +167,18 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
         ax[2].set_title("true depth (white: no surface)", fontsize=9)
         x, y, yaw = (float(v) for v in data["pose"][i])
         draw_map(ax[3], load_scenario(name))
+        lines = []
         for ranges, style, label in ((data["laser"][i], "o-", "laser (truth)"),
                                      (pred_ranges[i], "x--", "pseudo-laser")):
             px, py = x + ranges * np.cos(yaw + angles), y + ranges * np.sin(yaw + angles)
-            ax[3].plot(px, py, style, ms=4, lw=0.8, label=label)
-        ax[3].plot([x], [y], "k^", ms=6)
-        ax[3].set_xlim(x - 3.8, x + 3.8), ax[3].set_ylim(y - 3.8, y + 3.8)
+            lines += ax[3].plot(px, py, style, ms=4, lw=0.9, label=label, zorder=5)
+        ax[3].plot([x], [y], "k^", ms=6, zorder=6)
+        reach = e.range_max_m + 0.3
+        ax[3].set_xlim(x - reach, x + reach), ax[3].set_ylim(y - reach, y + reach)
         ax[3].set_aspect("equal")
         err = np.abs(pred_ranges[i] - data["laser"][i]).mean()
         ax[3].set_title(f"top-down, mean |error| {err:.2f} m", fontsize=9)
-        if r == 0:
-            ax[3].legend(fontsize=7, loc="upper right")
+        ax[3].legend(handles=lines, fontsize=7, loc="upper right")
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80)

@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         "val_frames": int(len(val["rgb"])), "steps": args.steps, "batch": args.batch,
         "lr": args.lr, "band_weight": args.band_weight, "band_rows": args.band_rows, "init": args.init,
         "worlds": [str(n) for n in data["world_names"]],
-        "render_s": round(render_s, 1), "wall_time_s": None, "torch": torch.__version__,
+        "render_s": round(render_s, 1), "wall_time_s": None, "torch": str(torch.__version__),
         "threads": torch.get_num_threads(), "device": device,
         "train": train_report,
         "val_laser": val_eval["laser"], "val_image": val_eval["image"],

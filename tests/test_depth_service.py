@@ -1,0 +1,258 @@
+"""The depth service over real Zenoh on loopback (in-process router, client sessions):
+batching across concurrent askers, bad frames, metrics, liveliness, the actor's client
+waiting for a missing service, the spawned service process, and the shipped model on
+held-out evaluation-world frames."""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from actors.dataset import render_depth_dataset
+from actors.depth_client import DepthServiceClient, DepthServiceError, DepthServiceStopped
+from depth_service.model import DepthNet
+from depth_service.monodepth2_io import SHIPPED_WEIGHTS, load_configured_model
+from depth_service.service import DepthService, run_depth_service
+from depth_service.train import evaluate_depth
+from protocol.camera import depth_to_ranges
+from protocol.config import RunConfig
+from protocol.keys import Keys
+from protocol.messages import (DepthRequest, Metrics, decode_depth_reply, decode_metrics)
+from protocol.session import (AliveWatcher, free_tcp_endpoint, open_session, query_one,
+                              start_router, wait_for)
+
+torch.set_num_threads(1)
+RUN = "depthtest"
+KEYS = Keys(RUN)
+H, W = 96, 128
+
+
+class FrameDepth(torch.nn.Module):
+    """A stand-in depth network with a known answer per frame: every pixel at the same
+    z-depth ``0.5 + 2.5 * mean brightness`` (m). Records the batch sizes it is given."""
+
+    height, width, scale, min_depth, max_depth = H, W, 1.0, 0.1, 100.0
+    metric_depth = DepthNet.metric_depth
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.batches: list[int] = []
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.batches.append(int(x.shape[0]))
+        z = 0.5 + 2.5 * x.mean(dim=(1, 2, 3), keepdim=True)
+        disp = (1.0 / z - 1.0 / self.max_depth) / (1.0 / self.min_depth - 1.0 / self.max_depth)
+        return disp.expand(-1, 1, x.shape[2], x.shape[3])
+
+
+def expected_ranges(value: int, cfg: RunConfig) -> np.ndarray:
+    """What FrameDepth + the pseudo-laser give for a frame filled with ``value``."""
+    e = cfg.env
+    z = np.full((H, W), 0.5 + 2.5 * value / 255.0, np.float32)
+    return depth_to_ranges(z, e.n_beams, e.camera_hfov_deg, e.range_min_m, e.range_max_m)
+
+
+def frame(value: int) -> np.ndarray:
+    return np.full((H, W, 3), value, np.uint8)
+
+
+def make_config(endpoint: str, **depth: object) -> RunConfig:
+    cfg = RunConfig()
+    cfg.run.name = RUN
+    cfg.zenoh.mode = "client"
+    cfg.zenoh.connect = [endpoint]
+    for key, value in depth.items():
+        setattr(cfg.depth, key, value)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    endpoint = free_tcp_endpoint()
+    session = start_router([endpoint])
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture
+def sessions(router) -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """(service session, asker session), both clients of the router."""
+    a = open_session(make_config(router), "depth")
+    b = open_session(make_config(router), "actor")
+    yield a, b
+    b.close()
+    a.close()
+
+
+@pytest.fixture
+def served(router, sessions) -> Iterator[tuple[DepthService, FrameDepth, zenoh.Session, RunConfig]]:
+    cfg = make_config(router, max_batch=8, max_wait_ms=30.0, timeout_s=5.0)
+    model = FrameDepth()
+    service = DepthService(cfg, sessions[0], model)
+    assert wait_for(lambda: query_one(sessions[1], KEYS.depth_infer,
+                                      DepthRequest(99, 0, frame(0)).encode(), 1.0) is not None, 5)
+    yield service, model, sessions[1], cfg
+    service.close()
+
+
+def test_concurrent_askers_are_batched_and_each_gets_its_own_answer(served):
+    service, model, asker, cfg = served
+    frames_before = service.stats.frames
+    n_actors, n_frames = 6, 5
+    results: dict[int, list[tuple[int, np.ndarray]]] = {}
+    errors: list[BaseException] = []
+    start = threading.Barrier(n_actors)
+
+    def actor(i: int) -> None:
+        client = DepthServiceClient(asker, cfg, actor_id=i)
+        start.wait()
+        try:
+            results[i] = [(v, client.ranges(frame(v), None))
+                          for v in (10 + 40 * i + 7 * j for j in range(n_frames))]
+        except BaseException as exc:  # reported in the main thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=actor, args=(i,)) for i in range(n_actors)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert not errors and len(results) == n_actors
+    for i, answers in results.items():
+        for value, ranges in answers:  # the answer to this asker's own frame
+            assert ranges.dtype == np.float32
+            assert ranges == pytest.approx(expected_ranges(value, cfg), rel=1e-4), (i, value)
+    assert service.stats.frames - frames_before == n_actors * n_frames
+    assert max(model.batches) > 1  # concurrent frames shared forward passes
+    assert service.stats.batches < n_actors * n_frames
+
+
+def test_reply_carries_ids_model_time_and_disparity_row(served):
+    _, _, asker, cfg = served
+    reply = decode_depth_reply(query_one(asker, KEYS.depth_infer,
+                                         DepthRequest(4, 17, frame(100)).encode(), 5.0))
+    assert (reply.actor_id, reply.frame_id, reply.error) == (4, 17, None)
+    assert reply.ranges == pytest.approx(expected_ranges(100, cfg), rel=1e-4)
+    assert reply.disparity.shape == (W,) and reply.model_ms > 0
+
+
+def test_bad_frames_are_rejected_counted_and_the_service_goes_on(served):
+    service, _, asker, cfg = served
+    small = decode_depth_reply(query_one(asker, KEYS.depth_infer,
+                                         DepthRequest(2, 5, np.zeros((48, 64, 3), np.uint8)).encode()))
+    assert (small.actor_id, small.frame_id, small.ranges.size) == (2, 5, 0)
+    assert "64x48" in small.error and "env.camera_width" in small.error
+    with pytest.raises(RuntimeError, match="not a valid depth_request"):
+        query_one(asker, KEYS.depth_infer, b"\xc1 not msgpack")
+    with pytest.raises(RuntimeError, match="not a valid depth_request"):
+        query_one(asker, KEYS.depth_infer, Metrics("x", {"a": 1}).encode())  # another type
+    with pytest.raises(RuntimeError, match="not a valid depth_request"):
+        query_one(asker, KEYS.depth_infer)  # no payload at all
+    assert service.stats.reject_reasons == {"bad_frame": 1, "malformed": 3}
+    client = DepthServiceClient(asker, cfg, actor_id=3)
+    with pytest.raises(DepthServiceError, match="camera size"):
+        client.ranges(np.zeros((48, 64, 3), np.uint8), None)
+    assert client.ranges(frame(60), None) == pytest.approx(expected_ranges(60, cfg), rel=1e-4)
+    assert service.stats.rejected == 5
+
+
+def test_metrics_and_liveliness(served, sessions):
+    service, _, asker, cfg = served
+    got: list[dict] = []
+    sub = asker.declare_subscriber(KEYS.metrics("depth"),
+                                   lambda s: got.append(decode_metrics(s.payload.to_bytes()).values))
+    watcher = AliveWatcher(asker, KEYS, "depth")
+    client = DepthServiceClient(asker, cfg, actor_id=1)
+    client.ranges(frame(30), None)
+    with pytest.raises(RuntimeError, match="not a valid depth_request"):
+        query_one(asker, KEYS.depth_infer, b"junk")
+    assert wait_for(lambda: any(v["frames"] >= 2 and v["rejected"] >= 1 for v in got), 5)
+    v = got[-1]
+    for key in ("frames_per_s", "batches", "mean_batch", "queue_wait_ms_mean",
+                "queue_wait_ms_p95", "model_ms_mean", "queue_depth", "actors_active",
+                "rejected_malformed", "batch_1"):
+        assert key in v, key
+    assert wait_for(lambda: watcher.members() == [("depth", 0)], 5)
+    service.close()
+    assert wait_for(lambda: watcher.members() == [], 5)
+    watcher.undeclare()
+    sub.undeclare()
+
+
+def test_client_waits_for_a_missing_service_then_succeeds(router, sessions, caplog):
+    service_session, asker = sessions
+    cfg = make_config(router, timeout_s=0.3)
+    client = DepthServiceClient(asker, cfg, actor_id=5, retry_interval_s=0.1)
+    out: list[np.ndarray] = []
+    caplog.set_level(logging.WARNING, logger="zenav.depth_client")
+    t = threading.Thread(target=lambda: out.append(client.ranges(frame(80), None)))
+    t.start()
+    assert wait_for(lambda: client.retries >= 3, 5)  # asking again and again, no answer
+    assert not out
+    service = DepthService(cfg, service_session, FrameDepth())
+    try:
+        t.join(10)
+        assert out and out[0] == pytest.approx(expected_ranges(80, cfg), rel=1e-4)
+    finally:
+        service.close()
+    assert "depth service not answering" in caplog.text and "waiting" in caplog.text
+    assert client.stats()["replies"] == 1 and client.stats()["waited_s"] > 0
+
+
+def test_a_stop_event_ends_the_wait(router, sessions):
+    stop = threading.Event()
+    client = DepthServiceClient(sessions[1], make_config(router, timeout_s=0.3), 0, stop=stop,
+                                retry_interval_s=0.1)
+    threading.Timer(0.4, stop.set).start()
+    t0 = time.monotonic()
+    with pytest.raises(DepthServiceStopped):
+        client.ranges(frame(1), None)
+    assert time.monotonic() - t0 < 2.0
+
+
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="no shipped checkpoint")
+def test_spawned_service_with_the_shipped_model_stops_on_sigterm(router, sessions):
+    cfg = make_config(router)
+    child = mp.get_context("spawn").Process(target=run_depth_service, args=(cfg.to_toml(),))
+    child.start()
+    try:
+        watcher = AliveWatcher(sessions[1], KEYS, "depth")
+        assert wait_for(lambda: watcher.members() == [("depth", 0)], 60)
+        os.kill(child.pid, signal.SIGINT)  # ignored: only the launcher's SIGTERM stops it
+        rgb = render_depth_dataset(["eval1"], 1, cfg, seed=3, progress=False)["rgb"][0]
+        ranges = DepthServiceClient(sessions[1], cfg, 0).ranges(rgb, None)
+        assert ranges.shape == (cfg.env.n_beams,) and child.is_alive()
+        os.kill(child.pid, signal.SIGTERM)
+        child.join(20)
+        assert child.exitcode == 0
+        assert wait_for(lambda: watcher.members() == [], 5)
+        watcher.undeclare()
+    finally:
+        if child.is_alive():
+            child.kill()
+            child.join()
+
+
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="no shipped checkpoint")
+def test_shipped_model_beats_a_fixed_threshold_on_unseen_worlds():
+    cfg = RunConfig()
+    model = load_configured_model(cfg.depth)  # depth.weights empty: the shipped file
+    assert model.variant == "small" and SHIPPED_WEIGHTS.stat().st_size <= 10e6
+    data = render_depth_dataset(["eval1", "eval2"], 40, cfg, seed=12345, randomise=False,
+                                progress=False)
+    e = cfg.env
+    result = evaluate_depth(model, data["rgb"], data["depth"], e.camera_hfov_deg, e.n_beams,
+                            e.range_min_m, e.range_max_m, true_ranges=data["laser"])
+    assert result["laser"]["mae_m"] < 0.25
+    assert result["laser"]["abs_rel"] < 0.15
+    assert result["image"]["a1"] > 0.8
