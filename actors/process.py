@@ -2,6 +2,7 @@
 
 Loop, top to bottom (:meth:`Actor.run`):
 
+0. wait until a learner is alive (liveliness): nobody would receive the transitions;
 1. act: uniformly at random until the learner's first weights arrive (broadcast on
    ``weights`` or answered by ``weights/latest``), then with the newest version held;
 2. step the env, append the transition to a columnar batch (stamped with the policy
@@ -14,6 +15,14 @@ Loop, top to bottom (:meth:`Actor.run`):
 The actor never resends: a batch published while no learner listens is gone, and the
 learner sees the gap in the sequence numbers. It logs when it loses and regains the
 learner (liveliness), and keeps acting meanwhile with the weights it has.
+
+A learner that restarts (from its newest checkpoint) is a new *incarnation* (the
+``incarnation`` value of its metrics changes): its weight versions start again from the
+checkpoint's update count, lower than what the actor holds, so the actor takes the new
+incarnation's next weights whatever their version; and its delivery receipts restart
+from the checkpoint's counts, so what the actor sent before the new learner came up is
+no longer counted as in flight (else the throttle would wait for receipts that can
+never come).
 """
 
 from __future__ import annotations
@@ -32,8 +41,8 @@ from protocol.keys import Keys
 from protocol.messages import (NO_POLICY, DepthRequest, EpisodeStats, Metrics, ProtocolError,
                                TransitionBatch, decode_metrics, decode_weights)
 from protocol.policy import ExportedPolicy, PolicyError
-from protocol.session import (AliveWatcher, declare_alive, episodes_publisher,
-                              metrics_publisher, open_session, query_one,
+from protocol.session import (ROUTER_WAIT_S, AliveWatcher, declare_alive,
+                              episodes_publisher, metrics_publisher, open_session, query_one,
                               transitions_publisher)
 
 log = logging.getLogger("zenav.actor")
@@ -57,6 +66,9 @@ class ActorStats:
     weights_rejected: int = 0
     policy_version: int = NO_POLICY
     learner_alive: bool = False
+    learner_losses: int = 0  # times the learner went away while this actor ran
+    learner_incarnations: int = 0  # distinct learner incarnations seen
+    throttled_s: float = 0.0  # time spent waiting for the learner's receipts
     started: float = field(default_factory=time.monotonic)
 
     def values(self) -> dict[str, int | float | bool]:
@@ -140,6 +152,11 @@ class Actor:
         self._token = declare_alive(session, self.keys, "actor", actor_id)
         self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
         self._acked = 0  # the learner's next expected step of ours (metrics/learner)
+        self._floor = 0  # our step count when the current learner came up: what was sent
+        # before that is received or lost, never in flight to it
+        self._incarnation: int | None = None  # of the learner whose receipts we hold
+        self._any_version = False  # take the next weights whatever their version
+        self._refetch = False  # ask weights/latest from the main loop
         self._learner_metrics = session.declare_subscriber(self.keys.metrics("learner"),
                                                            self._on_learner_metrics)
         self._watcher = AliveWatcher(session, self.keys, "learner",
@@ -168,8 +185,9 @@ class Actor:
             return
         with self._lock:
             newest = self._incoming or self.policy
-            if newest is None or policy.version > newest.version:
+            if newest is None or policy.version > newest.version or self._any_version:
                 self._incoming = policy
+                self._any_version = False
         self.stats.weights_received += 1
 
     def _on_weights(self, sample) -> None:  # Zenoh thread: decode and hand over
@@ -191,7 +209,26 @@ class Actor:
             values = decode_metrics(sample.payload.to_bytes()).values
         except ProtocolError:
             return
+        incarnation = values.get("incarnation")
+        if isinstance(incarnation, int) and incarnation != self._incarnation:
+            self._new_learner(incarnation)
         self._acked = int(values.get(f"actor{self.id}_next_step", 0))
+
+    def _new_learner(self, incarnation: int) -> None:
+        """A learner incarnation other than the one we knew: restart the receipt count
+        from what we have sent now and take its weights even if their version is lower."""
+        known = self._incarnation is not None
+        self._incarnation = incarnation
+        self.stats.learner_incarnations += 1
+        if known:
+            self._floor = self._first_step
+            with self._lock:
+                self._any_version = True
+            self._refetch = True
+            log.info("actor %d: a new learner incarnation; will take its weights", self.id)
+
+    def _acked_or_floor(self) -> int:
+        return max(self._acked, self._floor)
 
     def wait_delivered(self, timeout_s: float) -> bool:
         """Wait until the learner reports having received everything this actor sent.
@@ -200,10 +237,10 @@ class Actor:
         would discard what the transport still holds (the learner may be applying
         backpressure). Returns False on time-out or when no learner is alive."""
         deadline = time.monotonic() + timeout_s
-        while self._acked < self._first_step:
+        while self._acked_or_floor() < self._first_step:
             if not self.stats.learner_alive or time.monotonic() > deadline:
                 log.warning("actor %d: learner confirmed %d of %d transitions before stop",
-                            self.id, self._acked, self._first_step)
+                            self.id, self._acked_or_floor(), self._first_step)
                 return False
             time.sleep(0.05)
         return True
@@ -213,18 +250,24 @@ class Actor:
         ``actors.max_in_flight`` transitions behind what this actor sent, wait (but
         never for a learner that is gone: then the actor acts on)."""
         limit = self.cfg.actors.max_in_flight
-        while (limit and self.stats.learner_alive and self._first_step - self._acked > limit
+        if not limit:
+            return
+        t0 = time.monotonic()
+        while (self.stats.learner_alive and self._first_step - self._acked_or_floor() > limit
                and not stop.is_set()):
             time.sleep(0.005)
+        self.stats.throttled_s += time.monotonic() - t0
 
-    def _learner_joined(self, role, ident) -> None:
+    def _learner_joined(self, role, ident) -> None:  # Zenoh thread
         if not self.stats.learner_alive:
             log.info("actor %d: learner %s is up", self.id, ident)
+            self._floor = self._first_step  # nothing sent so far is in flight to it
         self.stats.learner_alive = True
 
-    def _learner_left(self, role, ident) -> None:
+    def _learner_left(self, role, ident) -> None:  # Zenoh thread
         self.stats.learner_alive = bool(self._watcher.members())
         if not self.stats.learner_alive:
+            self.stats.learner_losses += 1
             log.warning("actor %d: lost the learner; acting on with policy version %d",
                         self.id, self.stats.policy_version)
 
@@ -241,6 +284,9 @@ class Actor:
     # -- acting -----------------------------------------------------------------------
 
     def _action(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
+        if self._refetch:  # a new learner incarnation: its newest weights, now
+            self._refetch = False
+            self.fetch_latest(timeout_s=0.5)
         self._swap_policy()
         if self.policy is None or self.stats.env_steps < self.cfg.actors.random_steps:
             return self.rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32), NO_POLICY
@@ -262,8 +308,26 @@ class Actor:
         values["final"] = final
         self._metrics.put(Metrics(f"actor-{self.id}", values).encode())
 
+    def wait_for_learner(self, stop: threading.Event) -> bool:
+        """Block until a learner holds its liveliness token (True) or ``stop`` is set.
+        Only at start: transitions published before any learner listens would be lost,
+        while a learner that goes away later is waited for by acting on."""
+        t0 = last_log = time.monotonic()
+        while not self.stats.learner_alive:
+            if stop.wait(0.05):
+                return False
+            if time.monotonic() - last_log >= 10.0:
+                log.info("actor %d: waiting for a learner (%.0f s)", self.id,
+                         time.monotonic() - t0)
+                last_log = time.monotonic()
+        return True
+
     def run(self, stop: threading.Event, max_steps: int | None = None) -> ActorStats:
-        """Act until ``stop`` is set (or ``max_steps`` env steps); flush and report."""
+        """Once a learner is up, act until ``stop`` is set (or ``max_steps`` env steps);
+        flush and report."""
+        if not self.wait_for_learner(stop):
+            self.publish_metrics(final=True)
+            return self.stats
         self.fetch_latest(timeout_s=1.0)
         obs, info = self.env.reset(seed=self.cfg.run.seed + self.id)
         self.stats.started = time.monotonic()  # rates count acting time only
@@ -350,7 +414,7 @@ def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, (lambda *_: stop.set()) if handle_sigint else signal.SIG_IGN)
-    session = open_session(cfg, "actor")
+    session = open_session(cfg, "actor", wait_s=ROUTER_WAIT_S)
     actor = None
     try:
         actor = Actor(cfg, actor_id, session)

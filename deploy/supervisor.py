@@ -1,8 +1,15 @@
-"""Child-process supervision for ``zenav up``: spawn roles, notice deaths, restart or stop.
+"""Child-process supervision for ``zenav up`` and ``zenav actors``: spawn roles, notice
+deaths, restart or stop.
 
 Every child is started with the ``spawn`` start method (never fork a process that
 may have opened a Zenoh session) and is stopped with SIGTERM first, so it can flush,
 checkpoint and close its session, then SIGKILL after a grace period.
+
+A restartable child that dies is started again: at once if it had run for
+:data:`STABLE_S` seconds, else after a back-off that doubles from :data:`BACKOFF_S` up
+to :data:`MAX_BACKOFF_S` (a child that cannot start must not spin). It is given up
+after ``max_restarts`` quick deaths in a row. Each start is logged with the pid
+(``<name> started (pid N)``), which is how scripts find a role's process.
 """
 
 from __future__ import annotations
@@ -19,6 +26,11 @@ log = logging.getLogger("zenav.up")
 
 _CTX = mp.get_context("spawn")
 
+STABLE_S = 30.0
+"""A child that ran this long before dying is restarted at once, its streak forgotten."""
+BACKOFF_S = 0.5
+MAX_BACKOFF_S = 10.0
+
 
 @dataclass
 class Child:
@@ -29,17 +41,26 @@ class Child:
     args: tuple
     restart: bool = False
     process: mp.process.BaseProcess | None = None
-    restarts: int = 0
+    restarts: int = 0  # restarts so far (all of them)
+    quick_deaths: int = 0  # deaths in a row within STABLE_S of a start
     exit_codes: list[int] = field(default_factory=list)
+    started_at: float = 0.0  # time.monotonic() of the last start
+    restart_at: float | None = None  # a restart is due then
 
     def start(self) -> None:
         self.process = _CTX.Process(target=self.target, args=self.args, name=self.name,
                                     daemon=False)
         self.process.start()
+        self.started_at, self.restart_at = time.monotonic(), None
+        log.info("%s started (pid %d)", self.name, self.process.pid)
 
     @property
     def alive(self) -> bool:
         return self.process is not None and self.process.is_alive()
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process is not None else None
 
 
 class Supervisor:
@@ -56,12 +77,26 @@ class Supervisor:
         self.children.append(child)
         return child
 
+    def child(self, name: str) -> Child:
+        """The child called ``name`` (KeyError if there is none)."""
+        for c in self.children:
+            if c.name == name:
+                return c
+        raise KeyError(f"no child called {name!r}")
+
     def poll(self) -> list[Child]:
-        """Check every child once. A child that exited 0 has finished. Restarts
-        restartable children that failed and returns the children that failed for good
-        (not restartable, or out of restarts)."""
+        """Check every child once. A child that exited 0 has finished. Schedules the
+        restart of restartable children that failed, starts those that are due, and
+        returns the children that failed for good (not restartable, or out of restarts).
+        A child waiting for its restart has ``process`` None and a non-zero last exit
+        code."""
         dead_for_good: list[Child] = []
+        now = time.monotonic()
         for child in self.children:
+            if child.restart_at is not None and child.restart and now >= child.restart_at:
+                child.restarts += 1
+                child.start()
+                continue
             proc = child.process
             if proc is None or proc.is_alive() or proc.exitcode is None:
                 continue
@@ -72,11 +107,18 @@ class Supervisor:
             if code == 0:
                 log.info("%s finished", child.name)
                 continue
-            if child.restart and child.restarts < self.max_restarts:
-                child.restarts += 1
-                log.warning("%s exited with code %s; restarting (restart %d)",
-                            child.name, _describe_exit(code), child.restarts)
-                child.start()
+            ran_s = now - child.started_at
+            child.quick_deaths = 0 if ran_s >= STABLE_S else child.quick_deaths + 1
+            if child.restart and child.quick_deaths <= self.max_restarts:
+                delay = 0.0 if not child.quick_deaths else min(
+                    MAX_BACKOFF_S, BACKOFF_S * 2 ** (child.quick_deaths - 1))
+                child.restart_at = now + delay
+                log.warning("%s exited with code %s after %.1f s; restarting in %.1f s "
+                            "(restart %d)", child.name, _describe_exit(code), ran_s, delay,
+                            child.restarts + 1)
+                if delay == 0.0:
+                    child.restarts += 1
+                    child.start()
             else:
                 log.error("%s exited with code %s", child.name, _describe_exit(code))
                 dead_for_good.append(child)
@@ -86,7 +128,7 @@ class Supervisor:
         """SIGTERM the chosen children (all by default), wait, SIGKILL stragglers."""
         chosen = [c for c in self.children if names is None or c.name in names]
         for child in chosen:
-            child.restart = False
+            child.restart, child.restart_at = False, None
             if child.alive:
                 os.kill(child.process.pid, signal.SIGTERM)  # type: ignore[union-attr]
         deadline = time.monotonic() + grace_s

@@ -10,8 +10,16 @@ tests/test_session.py):
   their addresses but does not forward between peers), so a peer must listen: loopback
   ``tcp/127.0.0.1:0`` when every connect endpoint is on this host, else Zenoh's default.
   Peers keep talking while the router is down. A *client* sends everything through the
-  router; ``open`` fails at once (ZError) if no connect endpoint answers. Both reconnect
-  by themselves when the router comes back.
+  router; ``open`` fails at once (ZError) if no connect endpoint answers (hence
+  ``open_session(..., wait_s=...)``, which retries). Both reconnect by themselves when the
+  router comes back: Zenoh retries the connect endpoints with a back-off (default 1 s
+  doubling to 4 s; zenav sets :data:`CONNECT_RETRY`, 0.25 s to 1 s, so a restarted
+  router is rejoined within about a second). Declarations (subscribers, queryables,
+  liveliness tokens) are re-announced on the new link; what was published while no
+  router was reachable is gone (transitions: a sequence gap the learner counts).
+- A link that carries no traffic for the lease (10 s) is dropped, and a BLOCK publisher
+  that cannot send for ``wait_before_close`` (5 s) closes its link: a network cut longer
+  than that costs a reconnect, a shorter one only delays.
 - Subscribers / queryables declared with a Python callback stay active after their
   Python object is dropped; they end with ``undeclare()`` or ``session.close()``. A
   liveliness token is the opposite: dropping its object undeclares it, so keep it.
@@ -31,6 +39,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import logging
 import socket
 import threading
 import time
@@ -44,7 +53,15 @@ from protocol.config import RunConfig, ZenohSection
 from protocol.keys import Keys, check_name
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
-"""Where a router listens when neither ``listen`` nor ``zenoh.listen`` says (loopback)."""
+"""Where a router listens when neither ``listen``, ``zenoh.listen`` nor the config file
+says (loopback)."""
+
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+"""Reconnection back-off of clients and peers (``connect/retry``) unless the config file
+sets one."""
+
+ROUTER_WAIT_S = 60.0
+"""How long a standalone role waits for its router to answer before it gives up."""
 
 ENCODING = "application/msgpack"
 """Zenoh encoding stamped on every zenav publication."""
@@ -63,6 +80,8 @@ QOS: dict[str, dict[str, Any]] = {
 """Publisher settings (keyword arguments of ``Session.declare_publisher``) per key kind."""
 
 PeerCallback = Callable[[str, "int | str"], None]
+
+log = logging.getLogger("zenav.session")
 
 
 def _section(cfg: RunConfig | ZenohSection) -> ZenohSection:
@@ -89,9 +108,10 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     ``zenoh.config_file`` (JSON5: TLS, access control, tuning) is loaded first; on top:
     ``mode`` (``router`` for role router, else ``zenoh.mode``), connect endpoints
     (``zenoh.connect``; not for the router, whose router-to-router links belong in the
-    config file), listen endpoints (``listen``, else for the router ``zenoh.listen`` or
-    :data:`DEFAULT_ROUTER_ENDPOINT`, for a peer loopback when it only connects to this
-    host) and multicast scouting (``zenoh.multicast_scouting``, off by default).
+    config file), listen endpoints (``listen``, else for the router ``zenoh.listen``, the
+    config file's or :data:`DEFAULT_ROUTER_ENDPOINT`; for a peer loopback when it only
+    connects to this host), multicast scouting (``zenoh.multicast_scouting``, off by
+    default) and, for clients and peers, :data:`CONNECT_RETRY` unless the file has one.
     """
     z = _section(cfg)
     check_name("role", role)
@@ -105,8 +125,12 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     mode = "router" if role == "router" else z.mode
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "router":
-        listen = listen or z.listen or [DEFAULT_ROUTER_ENDPOINT]
+        file_listen = z.config_file and isinstance(
+            json.loads(conf.get_json("listen/endpoints")), list)
+        listen = listen or z.listen or (None if file_listen else [DEFAULT_ROUTER_ENDPOINT])
     else:
+        if json.loads(conf.get_json("connect/retry")) is None:
+            conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         if z.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(z.connect)))
         if listen is None and mode == "peer" and z.connect and all(
@@ -119,22 +143,38 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
 
 
 def open_session(cfg: RunConfig | ZenohSection, role: str,
-                 listen: list[str] | None = None) -> zenoh.Session:
-    """Open the Zenoh session of ``role``; a clear ConnectionError if it cannot."""
+                 listen: list[str] | None = None, wait_s: float = 0.0) -> zenoh.Session:
+    """Open the Zenoh session of ``role``; a clear ConnectionError if it cannot.
+
+    A client whose router does not answer fails at once unless ``wait_s`` > 0: then it
+    tries again every second (logging every 10 s) for up to ``wait_s`` seconds, so roles
+    started before their router (systemd, a rebooting router machine) come up by
+    themselves."""
     conf = zenoh_config(cfg, role, listen)
-    try:
-        return zenoh.open(conf)
-    except zenoh.ZError as exc:
-        z = _section(cfg)
-        raise ConnectionError(f"{role}: cannot open a zenoh session (mode "
-                              f"{'router' if role == 'router' else z.mode}, connect "
-                              f"{z.connect}, listen {listen}): {exc}") from None
+    deadline = time.monotonic() + wait_s
+    last_log = time.monotonic()
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            z = _section(cfg)
+            error = (f"{role}: cannot open a zenoh session (mode "
+                     f"{'router' if role == 'router' else z.mode}, connect {z.connect}, "
+                     f"listen {listen}): {exc}")
+            if role == "router" or time.monotonic() + 1.0 > deadline:
+                raise ConnectionError(error) from None
+            if time.monotonic() - last_log >= 10.0:
+                log.warning("%s: waiting for a router at %s", role, ", ".join(z.connect))
+                last_log = time.monotonic()
+            time.sleep(1.0)
+            conf = zenoh_config(cfg, role, listen)  # open() consumed the config
 
 
-def start_router(listen: list[str], cfg: RunConfig | ZenohSection | None = None
-                 ) -> zenoh.Session:
+def start_router(listen: list[str] | None,
+                 cfg: RunConfig | ZenohSection | None = None) -> zenoh.Session:
     """A Zenoh router in this process, listening on ``listen`` (e.g.
-    ``["tcp/127.0.0.1:7447"]``); it routes until the returned session is closed."""
+    ``["tcp/127.0.0.1:7447"]``; None: ``zenoh.listen``, the config file's, else
+    :data:`DEFAULT_ROUTER_ENDPOINT`); it routes until the returned session is closed."""
     return open_session(cfg if cfg is not None else ZenohSection(), "router", listen)
 
 

@@ -1,8 +1,13 @@
-"""``zenav router``: the deployment's Zenoh router, e.g. ``--listen tcp/0.0.0.0:7447``."""
+"""``zenav router``: the deployment's Zenoh router, e.g. ``--listen tcp/0.0.0.0:7447``.
+
+With ``--set zenoh.config_file=ROUTER.json5`` (see ``deploy/tls/router.json5``) it
+listens where that file says (unless ``--listen`` is given) and applies its TLS and
+access-control settings."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import threading
@@ -17,16 +22,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from protocol.session import DEFAULT_ROUTER_ENDPOINT, start_router
+    from protocol.session import start_router, zenoh_config
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)
-    listen = cfg.zenoh.listen or [DEFAULT_ROUTER_ENDPOINT]
+    listen = cfg.zenoh.listen or None  # None: the config file's, else loopback
+    conf = zenoh_config(cfg, "router", listen)
+    endpoints = json.loads(conf.get_json("listen/endpoints"))
+    acl = json.loads(conf.get_json("access_control/enabled"))
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
     router = start_router(listen, cfg)
-    log.info("router %s listening on %s (Ctrl-C to stop)", router.info.zid(), ", ".join(listen))
+    log.info("router %s listening on %s, access control %s (Ctrl-C to stop)",
+             router.info.zid(), ", ".join(endpoints), "on" if acl else "off")
     try:
         stop.wait()
     finally:

@@ -1,0 +1,278 @@
+"""Faults against real processes over real Zenoh on loopback: an actor, the learner and
+the router are SIGKILLed and restarted, and hostile payloads hit every key the learner
+listens to. Each test checks that the run goes on by itself and that the accounting
+says what happened. Processes are started with the ``spawn`` context
+(:mod:`test_faults_harness`); every test kills what it started, even on failure.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from learner.checkpoint import latest_checkpoint, load_checkpoint
+from learner import make_agent
+from learner.replay import ReplayBuffer
+from protocol.keys import Keys
+from protocol.messages import TransitionBatch, decode_weights
+from protocol.session import (free_tcp_endpoint, open_session, query_one, start_router,
+                              transitions_publisher, wait_matching)
+from protocol.spaces import ACT_DIM, obs_dim
+from test_faults_harness import Observer, Roles, fast_config
+
+BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK}  # lossless session.put
+STARTUP_S = 90  # a role's first metrics, on a loaded 2-core machine
+
+
+@pytest.fixture
+def router():
+    """An in-process router on a free loopback port (for tests that do not restart it)."""
+    endpoint = free_tcp_endpoint()
+    session = start_router([endpoint])
+    yield endpoint
+    session.close()
+
+
+def received(obs: Observer, actor_id: int) -> int:
+    return int(obs.get("learner", f"actor{actor_id}_received", 0))
+
+
+def test_actor_sigkill_learner_goes_on_and_takes_it_back(router, tmp_path):
+    cfg = fast_config("f-actor", [router])
+    with Roles() as roles, Observer(cfg) as obs:
+        roles.learner(cfg, tmp_path / "run")
+        doomed = roles.actor(cfg, 0)
+        roles.actor(cfg, 1)
+        obs.wait(lambda: received(obs, 0) > 200 and received(obs, 1) > 200
+                 and obs.get("learner", "actors_alive") == 2, STARTUP_S, "both actors")
+        roles.kill(doomed)
+        obs.wait(lambda: obs.get("learner", "actors_alive") == 1, 10,
+                 "the learner to see actor 0 gone (liveliness)")
+        before = {k: obs.get("learner", k) for k in ("updates", "transitions_received")}
+        got0 = received(obs, 0)
+        obs.wait(lambda: obs.get("learner", "updates") > before["updates"] + 20
+                 and received(obs, 1) > obs.get("learner", "actor1_received", 0) - 1
+                 and obs.get("learner", "transitions_received")
+                 > before["transitions_received"] + 100, 30,
+                 "the learner to go on with actor 1")
+        assert received(obs, 0) == got0  # nothing from the dead actor meanwhile
+        roles.actor(cfg, 0)  # the same id comes back: a new stream of actor 0
+        obs.wait(lambda: obs.get("learner", "actors_alive") == 2
+                 and obs.get("learner", "actor0_restarts") == 1
+                 and received(obs, 0) > got0 + 100, STARTUP_S,
+                 "the learner to accept actor 0 back")
+        learner = obs.latest["learner"]
+        assert learner["transitions_rejected"] == 0
+        assert learner["actor1_restarts"] == 0 and learner["sequence_gaps"] == 0, {
+            k: v for k, v in learner.items() if re.fullmatch(r"actor\d_\w+", k)}
+        assert learner["transitions_sent_seen"] == (learner["transitions_received"]
+                                                     + learner["transitions_lost"])
+
+
+def test_learner_sigkill_restarts_from_its_checkpoint(router, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = fast_config("f-learner", [router])
+    with Roles() as roles, Observer(cfg) as obs:
+        learner = roles.learner(cfg, run_dir)
+        roles.actor(cfg, 0)
+        obs.wait(lambda: obs.get("actor-0", "policy_version", -1) > 0
+                 and latest_checkpoint(run_dir) is not None
+                 and obs.get("learner", "updates", 0) > 60, STARTUP_S,
+                 "training with weights out and a checkpoint on disk")
+        first_incarnation = obs.get("learner", "incarnation")
+        roles.kill(learner)
+        broadcasts: list[bytes] = []  # weights put after the kill: the new learner's
+        sub = obs.session.declare_subscriber(obs.keys.weights,
+                                             lambda s: broadcasts.append(s.payload.to_bytes()))
+        ckpt = latest_checkpoint(run_dir)  # nothing is written after the SIGKILL
+        saved = restore(cfg, ckpt)
+        obs.wait(lambda: obs.get("actor-0", "learner_alive") is False, 10,
+                 "the actor to notice the learner is gone")
+        version, steps = (obs.get("actor-0", k) for k in ("policy_version", "env_steps"))
+        obs.wait(lambda: obs.get("actor-0", "env_steps") > steps + 30, 20,
+                 "the actor to act on without a learner")
+        assert obs.get("actor-0", "policy_version") == version  # with the last weights
+        roles.learner(cfg, run_dir)  # same run directory: resumes from the newest ckpt
+        obs.wait(lambda: obs.get("learner", "incarnation", first_incarnation)
+                 != first_incarnation, STARTUP_S, "the restarted learner's metrics")
+        first = next(m for m in obs.learner_history if m["incarnation"] != first_incarnation)
+        assert first["resumed_updates"] == saved["updates"]
+        assert first["updates"] >= saved["updates"]
+        assert first["buffer_size"] >= saved["buffer_size"]
+        assert first["actor0_received"] >= saved["received"]
+        # Its first broadcast (at once on resume) is the checkpoint's policy network.
+        obs.wait(lambda: broadcasts, 10, "the resumed learner's first broadcast")
+        sub.undeclare()
+        resumed = decode_weights(broadcasts[0])
+        assert resumed.version == saved["updates"]
+        for name, array in saved["policy"].items():
+            np.testing.assert_array_equal(resumed.arrays[name], array, err_msg=name)
+        # The actor takes the new incarnation's weights (lower versions than it held)
+        # and its transitions flow again: no deadlock on the old receipts.
+        got = int(first["actor0_received"])
+        obs.wait(lambda: obs.get("actor-0", "learner_incarnations") == 2
+                 and obs.get("actor-0", "policy_version") != version
+                 and received(obs, 0) > got + 200
+                 and obs.get("learner", "updates") > saved["updates"] + 40, 60,
+                 "the actor to switch to the new learner and training to go on")
+        m = obs.latest["learner"]
+        assert m["transitions_lost"] > 0  # sent while no learner listened, or since ckpt
+        assert m["transitions_sent_seen"] == m["transitions_received"] + m["transitions_lost"]
+        assert m["transitions_rejected"] == 0
+        # The optimisers went on from the checkpoint's: Adam's step counts continue.
+        obs.wait(lambda: (latest_checkpoint(run_dir) or ckpt) != ckpt, 15, "a new checkpoint")
+        later = restore(cfg, latest_checkpoint(run_dir))
+        assert later["adam_steps"] - saved["adam_steps"] == later["updates"] - saved["updates"]
+
+
+def restore(cfg, path: Path) -> dict:
+    """What a learner restored from ``path`` holds (read in this process)."""
+    agent = make_agent(cfg, obs_dim(cfg), 2)
+    buffer = ReplayBuffer(cfg.learner.replay_capacity, obs_dim(cfg), ACT_DIM)
+    state = load_checkpoint(path, agent, buffer, restore_rng=False)
+    optim = agent.state_dict()["optims"]["critic"]
+    return {"updates": agent.updates, "buffer_size": len(buffer),
+            "received": int(state["counters"]["actor.0.received"]),
+            "adam_steps": int(torch.stack(optim["steps"]).max()),
+            "policy": agent.export_policy().to_arrays()[0]}
+
+
+def test_router_restart_every_role_reconnects(tmp_path):
+    endpoint = free_tcp_endpoint()
+    cfg = fast_config("f-router", [endpoint])
+    with Roles() as roles:
+        router = roles.router(cfg, [endpoint])
+        with Observer(cfg) as obs:
+            roles.learner(cfg, tmp_path / "run")
+            roles.actor(cfg, 0)
+            obs.wait(lambda: received(obs, 0) > 200, STARTUP_S, "training through the router")
+            roles.kill(router)
+            time.sleep(2.0)  # down for a while: clients retry meanwhile
+            got = received(obs, 0)
+            router = roles.router(cfg, [endpoint])
+            t0 = time.monotonic()
+            obs.wait(lambda: received(obs, 0) > got + 50
+                     and obs.get("actor-0", "learner_alive") is True
+                     and sorted(obs.alive("learner") + obs.alive("actor")) == [0, 0], 20,
+                     "learner, actor and observer to reconnect")
+            reconnect_s = time.monotonic() - t0
+            m = obs.latest["learner"]
+            assert m["transitions_rejected"] == 0
+            assert m["transitions_sent_seen"] == m["transitions_received"] + m[
+                "transitions_lost"]
+            print(f"router restart: every role back and training in {reconnect_s:.1f} s; "
+                  f"{m['transitions_lost']} transitions lost while it was down")
+            assert reconnect_s < 10
+
+
+# -- hostile input --------------------------------------------------------------------------
+
+def batch(actor_id: int, seq: int, n: int = 8, **override) -> TransitionBatch:
+    rng = np.random.default_rng(actor_id * 1000 + seq)
+    fields = dict(actor_id=actor_id, seq=seq, first_step=seq * n, policy_version=-1,
+                  obs=rng.random((n, 14), dtype=np.float32),
+                  action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+                  reward=rng.standard_normal(n).astype(np.float32),
+                  next_obs=rng.random((n, 14), dtype=np.float32),
+                  terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
+    fields.update(override)
+    return TransitionBatch(**fields)
+
+
+def smuggle(msg: TransitionBatch, field: str, value: float) -> bytes:
+    """``msg`` on the wire with one value of ``field`` replaced (past the sender's own
+    validation, as a hostile sender would)."""
+    wire = msg.to_wire()
+    array = getattr(msg, field).copy()
+    array.flat[3] = value
+    wire[field]["data"] = array.tobytes()
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+def hostile_payloads() -> dict[str, list[bytes]]:
+    """Bad payloads for ``transitions/7``, by the rejection reason each must get."""
+    rng = np.random.default_rng(5)
+    good = batch(7, 0)
+    wire = good.to_wire()
+    huge = dict(wire, N=70_000)  # more rows than the protocol allows
+    return {
+        "malformed": [
+            *(rng.bytes(int(n)) for n in rng.integers(1, 2000, 20)),  # random bytes
+            b"", msgpack.packb([1, 2, 3]), msgpack.packb({"v": 1}),  # wrong shapes
+            msgpack.packb(dict(wire, v=99), use_bin_type=True),  # wrong protocol version
+            msgpack.packb(dict(wire, type="weights"), use_bin_type=True),
+            msgpack.packb(dict(wire, obs={"dtype": "<f8", "shape": [8, 14],
+                                          "data": b"\0" * 8 * 14 * 8}), use_bin_type=True),
+            msgpack.packb(huge, use_bin_type=True),
+            b"\x00" * (65 * 2 ** 20),  # over the 64 MiB payload limit
+            smuggle(good, "obs", np.nan), smuggle(good, "next_obs", np.inf),  # NaN / Inf
+            smuggle(good, "reward", -np.inf),
+        ],
+        "invalid_values": [batch(7, 0, action=np.full((8, 2), 3.0, np.float32)).encode(),
+                           smuggle(good, "action", -1.5)],
+        "actor_id_mismatch": [batch(8, 0).encode()],
+    }
+
+
+def test_hostile_input_to_the_learner_process(router, tmp_path):
+    cfg = fast_config("f-hostile", [router], "learner.warmup_steps=100000")
+    keys = Keys(cfg.run.name)
+    with Roles() as roles, Observer(cfg) as obs:
+        roles.learner(cfg, tmp_path / "run")
+        obs.wait(lambda: obs.alive("learner") == [0], STARTUP_S, "the learner")
+        attacker = open_session(cfg, "attacker")
+        try:
+            pub = transitions_publisher(attacker, keys, 7)
+            assert wait_matching(pub, 10)
+            pub.put(batch(7, 0, n=16).encode())  # a real batch first: actor 7 is known
+            obs.wait(lambda: obs.get("learner", "actor7_received") == 16, 10, "batch 0")
+            expected: dict[str, int] = {}
+            for reason, payloads in hostile_payloads().items():
+                for payload in payloads:
+                    pub.put(payload)
+                expected[reason] = len(payloads)
+            # Keys the learner's transitions/* subscription matches but that name no
+            # actor the protocol allows.
+            for bad_key in ("transitions/abc", "transitions/007", "transitions/-1",
+                            "transitions/99999999999999999999"):
+                attacker.put(f"{keys.prefix}/{bad_key}", batch(7, 0).encode(), **BLOCK)
+            expected["bad_key"] = 4
+            # Unknown actor ids: valid batches of 520 made-up actors. The first 511 are
+            # accounted (with actor 7, 512: the limit), the rest refused, so the
+            # accounting and metrics/learner stay bounded.
+            for i in range(1000, 1520):
+                attacker.put(keys.transitions(i), batch(i, 0, n=1).encode(), **BLOCK)
+            expected["too_many_actors"] = 520 - 511
+            # A flood: 5,000 garbage messages as fast as the transport takes them.
+            for _ in range(5000):
+                pub.put(b"\xc1flood")
+            expected["malformed"] += 5000
+            # Hostile queries on weights/latest and tokens on the watched liveliness keys.
+            # (still warming up: the learner answers with an error reply, and goes on).
+            for payload in (b"\xff" * 100, b"", msgpack.packb({"give": "me"})):
+                with pytest.raises(RuntimeError, match="no weights yet"):
+                    query_one(attacker, keys.weights_latest, payload, 5.0)
+            tokens = [attacker.liveliness().declare_token(f"{keys.prefix}/alive/actor/{n}")
+                      for n in ("x", "007", "12")]
+            pub.put(batch(7, 1, n=16).encode())  # after all of that, a real batch goes in
+            total = sum(expected.values())
+            obs.wait(lambda: obs.get("learner", "transitions_rejected") == total
+                     and obs.get("learner", "actor7_received") == 32, 60,
+                     f"{total} rejections and the second real batch")
+            m = obs.latest["learner"]
+            for reason, n in expected.items():
+                assert m[f"rejected_{reason}"] == n, (reason, m[f"rejected_{reason}"], n)
+            assert m["buffer_size"] == 32 + 511  # actor 7's rows and the 511 1-row batches
+            assert m["actor7_received"] == 32 and m["actor7_gaps"] == 0
+            assert sum(1 for k in m if re.fullmatch(r"actor\d+_received", k)) == 512
+            assert len(tokens) == 3
+        finally:
+            attacker.close()
+        assert roles.procs[0].is_alive()  # nothing crashed it

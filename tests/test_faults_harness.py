@@ -1,0 +1,170 @@
+"""Shared pieces of the fault tests (no tests here): small fast run configs, role
+processes started with the ``spawn`` context, and an observer session that keeps the
+newest metrics of every component and the live liveliness tokens.
+
+Every helper cleans up after itself: :class:`Roles` SIGKILLs whatever is still running
+when its ``with`` block ends, :class:`Observer` closes its session.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from protocol.config import RunConfig, load_config
+from protocol.keys import Keys
+from protocol.messages import ProtocolError, decode_metrics
+from protocol.session import AliveWatcher, open_session
+
+CTX = mp.get_context("spawn")
+
+FAST = ["learner.warmup_steps=128", "learner.batch_size=32", "learner.broadcast_every=20",
+        "learner.utd_ratio=0.25", "learner.max_behind=50", "learner.replay_capacity=8192",
+        "learner.checkpoint_every_s=1.0", "sac.hidden=[32, 32]", "actors.batch_size=16",
+        "actors.max_delay_s=0.1", "actors.max_in_flight=256", "env.world=env1",
+        "env.max_episode_steps=200", "recorder.enabled=false"]
+"""Small networks, early updates, frequent weights and checkpoints: a 2-core machine
+sees every phase of a run within seconds."""
+
+
+def fast_config(run: str, connect: list[str], *extra: str, mode: str = "client") -> RunConfig:
+    """A run config for the fault tests: run name ``run``, clients of ``connect``."""
+    cfg = load_config(None, FAST + list(extra))
+    cfg.run.name = run
+    cfg.zenoh.mode, cfg.zenoh.connect = mode, list(connect)
+    return cfg
+
+
+def serve_router(listen: list[str], config_toml: str) -> None:
+    """Spawn target: a Zenoh router until SIGTERM (a separate process, so it can be
+    killed and restarted)."""
+    from protocol.config import config_from_toml
+    from protocol.session import start_router
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    router = start_router(listen, config_from_toml(config_toml))
+    try:
+        stop.wait()
+    finally:
+        router.close()
+
+
+class Roles:
+    """Role processes of one test; ``with Roles() as roles`` kills the leftovers."""
+
+    def __init__(self) -> None:
+        self.procs: list[mp.process.BaseProcess] = []
+
+    def start(self, target: Callable[..., Any], *args: Any,
+              name: str = "role") -> mp.process.BaseProcess:
+        proc = CTX.Process(target=target, args=args, name=name, daemon=True)
+        proc.start()
+        self.procs.append(proc)
+        return proc
+
+    def learner(self, cfg: RunConfig, run_dir: Path) -> mp.process.BaseProcess:
+        from learner.process import run_learner
+
+        return self.start(run_learner, cfg.to_toml(), str(run_dir), name="learner")
+
+    def actor(self, cfg: RunConfig, actor_id: int) -> mp.process.BaseProcess:
+        from actors.process import run_actor
+
+        return self.start(run_actor, cfg.to_toml(), actor_id, None, name=f"actor-{actor_id}")
+
+    def router(self, cfg: RunConfig, listen: list[str]) -> mp.process.BaseProcess:
+        return self.start(serve_router, listen, cfg.to_toml(), name="router")
+
+    @staticmethod
+    def kill(proc: mp.process.BaseProcess) -> None:
+        """SIGKILL ``proc`` and reap it."""
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join(10)
+
+    @staticmethod
+    def stop(proc: mp.process.BaseProcess, grace_s: float = 30.0) -> int | None:
+        """SIGTERM, wait up to ``grace_s``, then SIGKILL; the exit code."""
+        if proc.is_alive():
+            os.kill(proc.pid, signal.SIGTERM)
+            proc.join(grace_s)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5)
+        return proc.exitcode
+
+    def __enter__(self) -> "Roles":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for proc in self.procs:
+            if proc.is_alive():
+                proc.kill()
+        for proc in self.procs:
+            proc.join(10)
+
+
+class Observer:
+    """A session of the run that keeps the newest metrics of each component
+    (``latest["learner"]``, ``latest["actor-0"]``...), every learner metrics message
+    (``learner_history``) and the live tokens (``alive()``)."""
+
+    def __init__(self, cfg: RunConfig, role: str = "observer") -> None:
+        self.cfg, self.keys = cfg, Keys(cfg.run.name)
+        self.session = open_session(cfg, role, wait_s=20)
+        self.latest: dict[str, dict[str, Any]] = {}
+        self.learner_history: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._sub = self.session.declare_subscriber(self.keys.metrics_all, self._on_metrics)
+        self._watcher = AliveWatcher(self.session, self.keys)
+
+    def _on_metrics(self, sample) -> None:
+        try:
+            m = decode_metrics(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        with self._lock:
+            self.latest[m.component] = m.values
+            if m.component == "learner":
+                self.learner_history.append(m.values)
+
+    def get(self, component: str, key: str, default: Any = None) -> Any:
+        with self._lock:
+            return self.latest.get(component, {}).get(key, default)
+
+    def alive(self, role: str) -> list[int | str]:
+        return [i for r, i in self._watcher.members() if r == role]
+
+    def wait(self, condition: Callable[[], bool], timeout_s: float, what: str) -> float:
+        """Poll ``condition`` until true; its wait in seconds, or a failure that names
+        ``what`` and shows the newest learner metrics."""
+        t0 = time.monotonic()
+        while not condition():
+            if time.monotonic() - t0 > timeout_s:
+                learner = {k: v for k, v in self.latest.get("learner", {}).items()
+                           if not k.startswith(("actor", "critic", "actor_"))}
+                raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}; "
+                                     f"learner metrics: {learner}; alive: "
+                                     f"{self._watcher.members()}")
+            time.sleep(0.05)
+        return time.monotonic() - t0
+
+    def close(self) -> None:
+        for thing in (self._watcher, self._sub):
+            try:
+                thing.undeclare()
+            except Exception:
+                pass
+        self.session.close()
+
+    def __enter__(self) -> "Observer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
