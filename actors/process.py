@@ -151,6 +151,7 @@ class Actor:
             self._camera = camera_publisher(session, self.keys, actor_id)
         self._token = declare_alive(session, self.keys, "actor", actor_id)
         self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
+        self._learner_owed = 0  # updates the learner owes (metrics/learner)
         self._acked = 0  # the learner's next expected step of ours (metrics/learner)
         self._floor = 0  # our step count when the current learner came up: what was sent
         # before that is received or lost, never in flight to it
@@ -213,6 +214,7 @@ class Actor:
         if isinstance(incarnation, int) and incarnation != self._incarnation:
             self._new_learner(incarnation)
         self._acked = int(values.get(f"actor{self.id}_next_step", 0))
+        self._learner_owed = int(values.get("owed_updates", 0))
 
     def _new_learner(self, incarnation: int) -> None:
         """A learner incarnation other than the one we knew: restart the receipt count
@@ -246,15 +248,18 @@ class Actor:
         return True
 
     def _throttle(self, stop: threading.Event) -> None:
-        """The actor half of the rate limiter: while the learner lags more than
-        ``actors.max_in_flight`` transitions behind what this actor sent, wait (but
-        never for a learner that is gone: then the actor acts on)."""
-        limit = self.cfg.actors.max_in_flight
-        if not limit:
+        """The rate limiter: wait while the learner owes more than ``learner.max_behind``
+        updates (it is behind the update-to-data ratio) or has not yet confirmed more
+        than ``actors.max_in_flight`` of this actor's transitions; never wait for a
+        learner that is gone (then the actor acts on). The learner itself always drains,
+        so delivery receipts stay prompt."""
+        limit, behind = self.cfg.actors.max_in_flight, self.cfg.learner.max_behind
+        if not (limit or behind):
             return
         t0 = time.monotonic()
-        while (self.stats.learner_alive and self._first_step - self._acked_or_floor() > limit
-               and not stop.is_set()):
+        while (self.stats.learner_alive and not stop.is_set()
+               and ((limit and self._first_step - self._acked_or_floor() > limit)
+                    or (behind and self._learner_owed > behind))):
             time.sleep(0.005)
         self.stats.throttled_s += time.monotonic() - t0
 

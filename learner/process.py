@@ -6,8 +6,9 @@ Loop, top to bottom (:meth:`Learner.run`):
    blocking congestion control holds the actors back): decode + validate, account per
    actor (sequence gaps = lost batches), insert into the replay buffer;
 2. do the updates owed by the update-to-data ratio:
-   ``updates <= utd_ratio * (transitions_added - warmup_steps)``; while more than
-   ``learner.max_behind`` are owed, stop draining (the rate limiter);
+   ``updates <= utd_ratio * (transitions_added - warmup_steps)``; the owed count goes
+   out in the metrics, and actors pause while it exceeds ``learner.max_behind`` (the
+   rate limiter; the learner itself always drains, so nothing waits in the transport);
 3. every ``broadcast_every`` updates publish the policy on ``weights`` (versioned by the
    update count) and keep it for ``weights/latest`` queries (late joiners);
 4. every second publish ``metrics/learner``; every ``checkpoint_every_s`` checkpoint.
@@ -182,6 +183,7 @@ class Learner:
             "weight_version": self.agent.updates if self.broadcasts else NO_POLICY,
             "policy_lag_updates": self.ingest.take_policy_lag(),
             "updates_per_s_mean": self._mean_update_rate(),
+            "owed_updates": self.owed_updates(),
             "actors_alive": len(self._watcher.members()), "final": final,
             "incarnation": self.incarnation, "pid": os.getpid(),
             "resumed_updates": self.resumed_updates,
@@ -207,8 +209,7 @@ class Learner:
         last_metrics = last_ckpt = time.monotonic()
         updates_at_metrics = self.agent.updates
         while not stop.is_set():
-            owed = self.owed_updates()
-            took = 0 if (lc.max_behind and owed > lc.max_behind) else self.drain()
+            took = self.drain()
             owed = self.owed_updates()
             if owed:
                 self.update(min(owed, UPDATES_PER_TURN))

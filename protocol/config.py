@@ -91,7 +91,7 @@ class ActorsSection:
     max_delay_s: float = _f(0.25, "publish a partial batch after this long", min=0.0)
     random_steps: int = _f(0, "act uniformly at random for at least this many steps "
                            "(always until the first weights arrive)", min=0)
-    max_in_flight: int = _f(2048, "pause while more transitions than this are sent but "
+    max_in_flight: int = _f(1024, "pause while more transitions than this are sent but "
                             "not yet confirmed by the learner (bounds policy lag); 0 = "
                             "never pause", min=0)
     restart: bool = _f(True, "zenav up restarts an actor that died")
@@ -107,9 +107,9 @@ class LearnerSection:
     batch_size: int = _f(128, "minibatch size (paper)", min=1)
     warmup_steps: int = _f(1000, "transitions in the buffer before the first update", min=0)
     utd_ratio: float = _f(1.0, "gradient updates per received transition", min=0.0)
-    max_behind: int = _f(2000, "rate limiter: stop taking transitions while this many "
-                         "updates are owed (backpressure slows the actors); 0 = never "
-                         "(updates decoupled from data)", min=0)
+    max_behind: int = _f(500, "rate limiter: actors pause while the learner owes more "
+                         "updates than this (to keep utd_ratio); 0 = never (updates "
+                         "decoupled from data)", min=0)
     broadcast_every: int = _f(200, "broadcast weights every K updates", min=1)
     checkpoint_every_s: float = _f(120.0, "periodic checkpoint interval", min=1.0)
     save_replay: bool = _f(True, "store the replay buffer in checkpoints")
