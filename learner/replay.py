@@ -80,6 +80,20 @@ class ReplayBuffer:
         versions = self._int_column("policy_version", policy_version, n)
         if n == 0:
             return 0
+        start = self._pos
+        if start + n <= self.capacity:  # the common case: one contiguous block, no wrap
+            rows, c = self._rows[start:start + n], self._cols
+            rows[:, c["obs"]] = obs
+            rows[:, c["action"]] = action
+            rows[:, c["reward"]] = reward[:, None]
+            rows[:, c["next_obs"]] = next_obs
+            rows[:, c["terminated"]] = terminated[:, None]
+            self._actor_id[start:start + n] = ids
+            self._policy_version[start:start + n] = versions
+            self._pos = (start + n) % self.capacity
+            self.size = min(self.size + n, self.capacity)
+            self.total_added += n
+            return n
         skip = max(0, n - self.capacity)  # only the newest `capacity` survive
         fields = {"obs": obs, "action": action, "reward": reward[:, None],
                   "next_obs": next_obs, "terminated": terminated[:, None]}
