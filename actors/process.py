@@ -119,14 +119,20 @@ class _Batch:
 class Actor:
     """One actor: env + policy + publishers on an open Zenoh session."""
 
-    def __init__(self, cfg: RunConfig, actor_id: int, session, env=None) -> None:
+    def __init__(self, cfg: RunConfig, actor_id: int, session, env=None,
+                 stop: threading.Event | None = None) -> None:
+        """``stop`` also ends a wait for the depth service (camera mode); pass the same
+        event to :meth:`run`."""
         import gymnasium as gym
 
         import actors  # noqa: F401  (registers zenav/Nav-v0)
 
         self.cfg, self.id, self.session = cfg, actor_id, session
+        self.stop = stop if stop is not None else threading.Event()
         self.keys = Keys(cfg.run.name)
         self.stats = ActorStats()
+        self.depth = None  # the depth service client (camera mode with depth_backend service)
+        self._stopped_errors: tuple[type[BaseException], ...] = ()  # a wait ended by stop
         self.env = env if env is not None else gym.make(
             "zenav/Nav-v0", world=cfg.env.world, obs=cfg.env.obs, config=cfg,
             depth_backend=self._depth_backend()).unwrapped
@@ -168,9 +174,11 @@ class Actor:
 
     def _depth_backend(self):
         if self.cfg.env.obs == "camera" and self.cfg.env.depth_backend == "service":
-            from actors.depth_client import DepthServiceClient
+            from actors.depth_client import DepthServiceClient, DepthServiceStopped
 
-            return DepthServiceClient(self.session, self.cfg, self.id)
+            self.depth = DepthServiceClient(self.session, self.cfg, self.id, stop=self.stop)
+            self._stopped_errors = (DepthServiceStopped,)
+            return self.depth
         return None
 
     def _accept(self, payload: bytes) -> None:
@@ -309,9 +317,22 @@ class Actor:
         self.stats.transitions_sent += n
 
     def publish_metrics(self, final: bool = False) -> None:
+        """``metrics/actor-<id>``: the counters, plus the depth client's (``depth_retries``
+        grows while the depth service does not answer)."""
         values = self.stats.values()
         values["final"] = final
+        if self.depth is not None:
+            values.update({f"depth_{k}": v for k, v in self.depth.stats().items()})
         self._metrics.put(Metrics(f"actor-{self.id}", values).encode())
+
+    def _report(self, done: threading.Event) -> None:
+        """Metrics every METRICS_PERIOD_S from a thread of their own: they keep coming
+        while the main loop waits (for the depth service, for the learner's receipts)."""
+        while not done.wait(METRICS_PERIOD_S):
+            try:
+                self.publish_metrics()
+            except Exception as exc:  # a closing session: the next period tries again
+                log.debug("actor %d: metrics not published: %s", self.id, exc)
 
     def wait_for_learner(self, stop: threading.Event) -> bool:
         """Block until a learner holds its liveliness token (True) or ``stop`` is set.
@@ -327,17 +348,33 @@ class Actor:
                 last_log = time.monotonic()
         return True
 
-    def run(self, stop: threading.Event, max_steps: int | None = None) -> ActorStats:
-        """Once a learner is up, act until ``stop`` is set (or ``max_steps`` env steps);
-        flush and report."""
-        if not self.wait_for_learner(stop):
-            self.publish_metrics(final=True)
-            return self.stats
+    def run(self, stop: threading.Event | None = None,
+            max_steps: int | None = None) -> ActorStats:
+        """Once a learner is up, act until ``stop`` (default: the constructor's) is set
+        or ``max_steps`` env steps are done; flush and report."""
+        stop = stop if stop is not None else self.stop
+        done = threading.Event()
+        reporter = threading.Thread(target=self._report, args=(done,), daemon=True,
+                                    name=f"actor-{self.id}-metrics")
+        reporter.start()
+        try:
+            if self.wait_for_learner(stop):
+                self._act(stop, max_steps)
+        except self._stopped_errors as exc:  # stopped while waiting for the depth service
+            log.info("%s", exc)
+        finally:
+            done.set()
+            reporter.join()
+        self._flush()
+        self.wait_delivered(DELIVERY_TIMEOUT_S)
+        self.publish_metrics(final=True)
+        return self.stats
+
+    def _act(self, stop: threading.Event, max_steps: int | None) -> None:
         self.fetch_latest(timeout_s=1.0)
         obs, info = self.env.reset(seed=self.cfg.run.seed + self.id)
         self.stats.started = time.monotonic()  # rates count acting time only
         ep_return, ep_len, ep_goals, ep_start = 0.0, 0, 0, time.monotonic()
-        last_metrics = time.monotonic()
         max_delay = self.cfg.actors.max_delay_s
         while not stop.is_set() and (max_steps is None or self.stats.env_steps < max_steps):
             action, version = self._action(obs)
@@ -377,13 +414,6 @@ class Actor:
                 ep_return, ep_len, ep_goals, ep_start = 0.0, 0, 0, time.monotonic()
             else:
                 obs = next_obs
-            if time.monotonic() - last_metrics >= METRICS_PERIOD_S:
-                self.publish_metrics()
-                last_metrics = time.monotonic()
-        self._flush()
-        self.wait_delivered(DELIVERY_TIMEOUT_S)
-        self.publish_metrics(final=True)
-        return self.stats
 
     def close(self) -> None:
         for thing in (self._watcher, self._weights_sub, self._learner_metrics, self._token,
@@ -422,7 +452,7 @@ def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
     session = open_session(cfg, "actor", wait_s=ROUTER_WAIT_S)
     actor = None
     try:
-        actor = Actor(cfg, actor_id, session)
+        actor = Actor(cfg, actor_id, session, stop=stop)
         stats = actor.run(stop, max_steps)
         log.info("actor %d: stopped after %d env steps, %d transitions sent in %d batches",
                  actor_id, stats.env_steps, stats.transitions_sent, stats.batches_sent)

@@ -276,3 +276,137 @@ def test_hostile_input_to_the_learner_process(router, tmp_path):
         finally:
             attacker.close()
         assert roles.procs[0].is_alive()  # nothing crashed it
+
+
+# -- the depth service ------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def depth_weights(tmp_path_factory) -> Path:
+    """An untrained "small" depth network: the service answers, the ranges mean nothing
+    (these tests are about the plumbing, not the pseudo-laser's accuracy)."""
+    from depth_service.model import build_depth_net
+    from depth_service.monodepth2_io import save_depth_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("depth") / "untrained-small.pt"
+    save_depth_checkpoint(path, build_depth_net("small"))
+    return path
+
+
+def depth_roles(roles: Roles, cfg) -> None:
+    from depth_service.service import run_depth_service
+
+    roles.start(run_depth_service, cfg.to_toml(), name="depth")
+
+
+def test_depth_service_sigkill_camera_actors_wait_and_go_on(router, tmp_path, depth_weights):
+    cfg = fast_config("f-depth", [router], "env.obs=camera", "env.depth_backend=service",
+                      f"depth.weights={str(depth_weights)!r}", "depth.timeout_s=1.0")
+    with Roles() as roles, Observer(cfg) as obs:
+        depth_roles(roles, cfg)
+        roles.learner(cfg, tmp_path / "run")
+        obs.wait(lambda: obs.alive("depth") == [0] and obs.alive("learner") == [0],
+                 STARTUP_S, "the depth service and the learner")
+        roles.actor(cfg, 0)
+        obs.wait(lambda: obs.get("actor-0", "env_steps", 0) > 50
+                 and obs.get("depth", "frames", 0) > 50, STARTUP_S, "camera-mode acting")
+        roles.kill(next(p for p in roles.procs if p.name == "depth"))
+        retries = obs.get("actor-0", "depth_retries", 0)
+        obs.wait(lambda: obs.get("actor-0", "depth_retries", 0) > retries + 2, 15,
+                 "the actor to report the depth service missing")
+        stalled = obs.get("actor-0", "env_steps")
+        time.sleep(1.5)
+        assert obs.get("actor-0", "env_steps") <= stalled + 1  # it waits: no invented ranges
+        depth_roles(roles, cfg)  # back: the actor goes on by itself
+        obs.wait(lambda: obs.get("actor-0", "env_steps") > stalled + 50
+                 and 0 < obs.get("depth", "frames", 0) < 10_000, STARTUP_S,
+                 "the actor to act again with the restarted service")
+        actor = obs.latest["actor-0"]
+        assert actor["depth_waited_s"] > 1.0
+        assert obs.get("learner", "transitions_rejected") == 0
+
+
+def test_hostile_input_to_the_depth_service(router, depth_weights):
+    from protocol.messages import DepthRequest, decode_depth_reply
+
+    cfg = fast_config("f-depth-hostile", [router], f"depth.weights={str(depth_weights)!r}")
+    keys = Keys(cfg.run.name)
+    e = cfg.env
+    good = DepthRequest(1, 0, np.zeros((e.camera_height, e.camera_width, 3), np.uint8))
+    with Roles() as roles, Observer(cfg) as obs:
+        depth_roles(roles, cfg)
+        obs.wait(lambda: obs.alive("depth") == [0], STARTUP_S, "the depth service")
+        asker = obs.session
+        wire = good.to_wire()
+
+        def ask(payload: bytes) -> str:
+            try:
+                reply = query_one(asker, keys.depth_infer, payload, 10.0)
+            except RuntimeError:
+                return "error reply"
+            return "no reply" if reply is None else (decode_depth_reply(reply).error
+                                                      and "failure reply" or "ranges")
+
+        rng = np.random.default_rng(3)
+        malformed = [rng.bytes(int(n)) for n in rng.integers(1, 3000, 10)] + [
+            b"", msgpack.packb([1, 2]), msgpack.packb(dict(wire, v=2), use_bin_type=True),
+            msgpack.packb(dict(wire, type="transitions"), use_bin_type=True),
+            msgpack.packb(dict(wire, rgb=dict(wire["rgb"], dtype="<f4")), use_bin_type=True),
+            b"\x00" * (65 * 2 ** 20)]
+        bad_frame = [DepthRequest(1, 1, np.zeros((4096, 4096, 3), np.uint8)).encode(),
+                     DepthRequest(1, 2, np.zeros((e.camera_height, 7, 3), np.uint8)).encode()]
+        answers = [ask(p) for p in malformed] + [ask(p) for p in bad_frame]
+        assert answers == ["error reply"] * len(malformed) + ["failure reply"] * 2
+        # A flood of garbage queries: each is answered with an error, none crashes it.
+        for reply in [asker.get(keys.depth_infer, payload=b"\xc1", timeout=10.0)
+                      for _ in range(300)]:
+            assert all(r.err is not None for r in reply)
+        assert ask(good.encode()) == "ranges"  # and a real frame still gets its ranges
+        want = {"rejected_malformed": len(malformed) + 300, "rejected_bad_frame": 2}
+        obs.wait(lambda: all(obs.get("depth", k) == n for k, n in want.items()), 10,
+                 f"the depth service to count {want}")
+        assert obs.get("depth", "rejected") == sum(want.values())
+        assert roles.procs[0].is_alive()
+
+
+# -- supervision and actor ids ------------------------------------------------------------------
+
+def test_supervisor_backs_off_a_crash_loop_and_gives_up():
+    from deploy.supervisor import BACKOFF_S, Supervisor
+    from test_faults_harness import exit_with
+
+    with Supervisor(max_restarts=3) as sup:
+        child = sup.add("crasher", exit_with, 3, restart=True)
+        starts, dead = [time.monotonic()], []
+        deadline = time.monotonic() + 30
+        while not dead and time.monotonic() < deadline:
+            restarts = child.restarts
+            dead = sup.poll()
+            if child.restarts > restarts:
+                starts.append(time.monotonic())
+            time.sleep(0.02)
+    assert dead == [child] and child.restarts == 3 and child.exit_codes == [3] * 4
+    gaps = np.diff(starts)  # 0.5 s, 1 s, 2 s after each quick death (plus start-up)
+    assert all(gap >= BACKOFF_S * 2 ** i for i, gap in enumerate(gaps)), gaps
+
+
+def test_first_id_auto_is_stable_per_host_and_avoids_live_ids(router):
+    from deploy.commands.actors import AUTO_BLOCK, auto_first_id, claim_first_id
+
+    first = auto_first_id("gpu-box", 8, set(), set())
+    assert first == auto_first_id("gpu-box", 8, set(), set())  # same host, same ids
+    assert first % AUTO_BLOCK == 0 and first != auto_first_id("cpu-box", 8, set(), set())
+    assert auto_first_id("gpu-box", 8, {first + 7}, set()) != first  # an id is taken
+    assert auto_first_id("gpu-box", 8, set(), {first}) != first  # the block is claimed
+    cfg = fast_config("f-ids", [router])
+    a, b = open_session(cfg, "actors"), open_session(cfg, "actors")
+    try:
+        first_a, claim_a = claim_first_id(a, cfg, 4, hostname="same-host")
+        first_b, claim_b = claim_first_id(b, cfg, 4, hostname="same-host")
+        assert first_a != first_b  # the second one on the host moves on
+        claim_a.undeclare()
+        first_c, claim_c = claim_first_id(a, cfg, 4, hostname="same-host")
+        assert first_c == first_a  # a restarted machine gets its ids back
+    finally:
+        a.close()
+        b.close()

@@ -168,3 +168,8 @@ class Observer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def exit_with(code: int) -> None:
+    """Spawn target: a role that dies at once with exit code ``code``."""
+    raise SystemExit(code)

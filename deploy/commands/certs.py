@@ -1,0 +1,160 @@
+"""``zenav certs --out DIR --hosts HOST[,HOST...]``: a private CA and one certificate per
+role for Zenoh TLS with mutual authentication, plus the role's Zenoh config files.
+
+Written to ``DIR``:
+
+- ``ca.pem`` (the CA certificate every process trusts) and ``ca-key.pem`` (the CA's
+  private key: it signs new certificates; keep it off the deployment machines);
+- ``<role>.pem`` / ``<role>-key.pem`` for each role (router, learner, actor, depth,
+  recorder): common name = the role, which is what the router's access control matches
+  (``cert_common_names``); the router's certificate also names every ``--hosts`` entry
+  (DNS name or IP address) as a subject alternative name, because clients check the
+  router's name against the endpoint they dial (``tls/HOST:7447``);
+- ``router.json5`` and ``<role>.json5``: the templates of ``deploy/tls/`` with
+  ``${CERTS_DIR}`` (the absolute path of ``DIR``, or ``--install-dir``) and ``${ROLE}``
+  filled in; a role reads its file through ``--set zenoh.config_file=...``.
+
+Keys are ECDSA P-256 (PKCS#8 PEM, mode 0600); certificates are X.509 v3 with both
+server and client authentication usages. Made with the ``openssl`` command line tool
+(OpenSSL 1.1.1 or newer must be on PATH).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+ROLES = ("router", "learner", "actor", "depth", "recorder")
+"""Certificate common names; the access-control templates grant rights by these."""
+
+TEMPLATES = Path(__file__).resolve().parents[1] / "tls"
+"""``deploy/tls/``: ``router.json5`` and ``client.json5``."""
+
+CA_NAME = "zenav-ca"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, metavar="DIR", help="folder to write")
+    parser.add_argument("--hosts", required=True, metavar="HOST[,HOST...]",
+                        help="names and addresses clients use to reach the router "
+                             "(comma separated, e.g. gpu-box,10.0.0.1)")
+    parser.add_argument("--days", type=int, default=825, help="certificate lifetime")
+    parser.add_argument("--roles", default=",".join(ROLES),
+                        help=f"roles to make certificates for (default: {','.join(ROLES)})")
+    parser.add_argument("--install-dir", metavar="DIR",
+                        help="where the files will live on the machines (written into the "
+                             "JSON5 configs; default: --out as an absolute path)")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite an existing CA (else it is reused to sign)")
+
+
+def san_entries(hosts: list[str]) -> list[str]:
+    """``subjectAltName`` entries of ``hosts``: ``IP:`` for addresses, ``DNS:`` else."""
+    out = []
+    for host in hosts:
+        try:
+            out.append(f"IP:{ipaddress.ip_address(host.strip('[]'))}")
+        except ValueError:
+            out.append(f"DNS:{host}")
+    return out
+
+
+def _openssl(*args: str) -> None:
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise SystemExit("zenav certs: the openssl command line tool is not on PATH")
+    done = subprocess.run([exe, *args], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"zenav certs: openssl {args[0]} failed: {done.stderr.strip()}")
+
+
+def _key(path: Path) -> None:
+    _openssl("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256",
+             "-out", str(path))
+    path.chmod(0o600)
+
+
+def make_ca(out: Path, days: int) -> None:
+    """``ca.pem`` + ``ca-key.pem``: a self-signed CA that may only sign certificates."""
+    _key(out / "ca-key.pem")
+    _openssl("req", "-x509", "-new", "-key", str(out / "ca-key.pem"), "-subj",
+             f"/CN={CA_NAME}", "-days", str(days), "-sha256", "-out", str(out / "ca.pem"),
+             "-addext", "basicConstraints=critical,CA:TRUE,pathlen:0",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+
+
+def make_leaf(out: Path, role: str, sans: list[str], days: int) -> None:
+    """``<role>.pem`` + ``<role>-key.pem`` signed by the CA in ``out``, CN = ``role``."""
+    key, cert = out / f"{role}-key.pem", out / f"{role}.pem"
+    _key(key)
+    ext = ("basicConstraints=critical,CA:FALSE\n"
+           "keyUsage=critical,digitalSignature\n"
+           "extendedKeyUsage=serverAuth,clientAuth\n"
+           f"subjectAltName={','.join([f'DNS:{role}', *sans])}\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        csr, extfile = Path(tmp) / "req.csr", Path(tmp) / "ext.cnf"
+        extfile.write_text(ext)
+        _openssl("req", "-new", "-key", str(key), "-subj", f"/CN={role}", "-out", str(csr))
+        _openssl("x509", "-req", "-in", str(csr), "-CA", str(out / "ca.pem"), "-CAkey",
+                 str(out / "ca-key.pem"), "-set_serial", str(_serial()), "-days", str(days),
+                 "-sha256", "-extfile", str(extfile), "-out", str(cert))
+
+
+def _serial() -> int:
+    import secrets
+
+    return secrets.randbits(63) | 1
+
+
+def render(template: str, certs_dir: str, role: str) -> str:
+    """A ``deploy/tls`` template with ``${CERTS_DIR}`` and ``${ROLE}`` filled in."""
+    return template.replace("${CERTS_DIR}", certs_dir).replace("${ROLE}", role)
+
+
+def write_configs(out: Path, roles: list[str], certs_dir: str) -> list[Path]:
+    """``router.json5`` and one ``<role>.json5`` per client role, from the templates."""
+    written = []
+    client = (TEMPLATES / "client.json5").read_text()
+    for role in roles:
+        text = (TEMPLATES / "router.json5").read_text() if role == "router" else client
+        path = out / f"{role}.json5"
+        path.write_text(render(text, certs_dir, role))
+        written.append(path)
+    return written
+
+
+def make_certs(out: str | Path, hosts: list[str], roles: list[str] = list(ROLES),
+               days: int = 825, install_dir: str | None = None,
+               force: bool = False) -> list[Path]:
+    """Everything :mod:`this command <deploy.commands.certs>` writes; returns the files."""
+    out = Path(out).resolve()
+    unknown = sorted(set(roles) - set(ROLES))
+    if unknown:
+        raise SystemExit(f"zenav certs: unknown role(s) {unknown}; known: {list(ROLES)}")
+    if not hosts or not all(hosts):
+        raise SystemExit("zenav certs: --hosts needs at least one name or address")
+    out.mkdir(parents=True, exist_ok=True)
+    if force or not (out / "ca.pem").exists() or not (out / "ca-key.pem").exists():
+        make_ca(out, days)
+    sans = san_entries(hosts)
+    for role in roles:
+        make_leaf(out, role, sans if role == "router" else [], days)
+    configs = write_configs(out, roles, install_dir or str(out))
+    return [out / "ca.pem", *(out / f"{r}.pem" for r in roles), *configs]
+
+
+def run(args: argparse.Namespace) -> int:
+    hosts = [h.strip() for h in args.hosts.split(",") if h.strip()]
+    roles = [r.strip() for r in args.roles.split(",") if r.strip()]
+    files = make_certs(args.out, hosts, roles, args.days, args.install_dir, args.force)
+    print(f"zenav certs: CA and certificates for {', '.join(roles)} in {Path(args.out)}; "
+          f"router names: {', '.join(hosts)}")
+    for path in files:
+        print(f"  {path.name}")
+    print("Copy ca.pem, <role>.pem, <role>-key.pem and <role>.json5 to each machine; keep "
+          "ca-key.pem elsewhere.")
+    return 0
