@@ -173,3 +173,45 @@ class Observer:
 def exit_with(code: int) -> None:
     """Spawn target: a role that dies at once with exit code ``code``."""
     raise SystemExit(code)
+
+
+METRIC_KEYS = ("updates", "transitions_received", "transitions_lost", "sequence_gaps",
+               "transitions_sent_seen", "transitions_rejected", "env_steps",
+               "transitions_sent", "learner_alive", "final", "policy_version")
+
+
+def observe(connect: str, run: str, out: str) -> None:
+    """Append every metrics message of run ``run`` to ``out`` as a JSON line: component,
+    the sender's clock (``sent_ns``), ours (``got_ns``) and the :data:`METRIC_KEYS` and
+    per-actor ``actor<i>_received`` / ``_lost`` values. Runs until SIGTERM (a process of
+    its own, e.g. inside a network namespace)."""
+    import json
+    import re
+
+    cfg = fast_config(run, [connect])
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    session = open_session(cfg, "observer", wait_s=60)
+    with open(out, "a", buffering=1) as f:
+        def on_metrics(sample) -> None:
+            try:
+                m = decode_metrics(sample.payload.to_bytes())
+            except ProtocolError:
+                return
+            values = {k: v for k, v in m.values.items() if k in METRIC_KEYS
+                      or re.fullmatch(r"actor\d+_(received|lost)", k)}
+            f.write(json.dumps({"component": m.component, "sent_ns": m.time_ns,
+                                "got_ns": time.time_ns(), **values}) + "\n")
+
+        sub = session.declare_subscriber(Keys(run).metrics_all, on_metrics)
+        stop.wait()
+        sub.undeclare()
+    session.close()
+
+
+if __name__ == "__main__":  # python tests/test_faults_harness.py observe ENDPOINT RUN FILE
+    import sys
+
+    if sys.argv[1:2] != ["observe"] or len(sys.argv) != 5:
+        raise SystemExit("usage: test_faults_harness.py observe ENDPOINT RUN FILE")
+    observe(*sys.argv[2:])
