@@ -28,6 +28,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
                 "topics, counts, gaps, episodes and completeness of an MCAP log"),
     "plot": ("protocol.mcap_log.plot_cli", "learning curves from a run's MCAP log"),
     "eval": ("deploy.commands.eval", "drive an evaluation world's destinations with a policy"),
+    "depth": ("deploy.commands.depth", "serve depth/infer: camera frames -> pseudo-laser ranges"),
+    "depth-train": ("deploy.commands.depth_train",
+                    "train the depth network on rendered simulator frames"),
+    "depth-eval": ("deploy.commands.depth_eval",
+                   "pseudo-laser and depth accuracy on the evaluation worlds"),
+    "certs": ("deploy.commands.certs", "make a CA and per-role TLS certificates"),
 }
 
 
