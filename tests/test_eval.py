@@ -1,0 +1,42 @@
+"""``zenav eval`` on a shipped policy: the report has the paper's fields, values are
+sane, and the plot is written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from actors.evaluate import resolve_policy, shipped_policies
+from protocol.policy import PolicyError
+
+
+def test_unknown_policy_names_the_shipped_ones():
+    with pytest.raises(PolicyError, match="no shipped policy"):
+        resolve_policy("no-such-policy")
+
+
+@pytest.mark.skipif("laser-env2" not in shipped_policies(), reason="no shipped laser-env2")
+def test_eval_on_a_shipped_policy(tmp_path):
+    out, plot = tmp_path / "eval.json", tmp_path / "eval.png"
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "eval", "--policy", "laser-env2", "--world",
+         "eval1", "--runs", "2", "--json", str(out), "--plot", str(plot)],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    report = json.loads(out.read_text())
+    for key in ("runs", "finished_destinations_mean", "all_finished_runs",
+                "final_return_mean", "travel_time_s_mean", "travel_distance_m_mean"):
+        assert key in report
+    assert len(report["runs"]) == report["n_runs"] == 2
+    for run in report["runs"]:
+        assert 0 <= run["finished_destinations"] <= run["destinations"] == 6
+        assert 0.0 < run["travel_time_s"] <= 400.0  # eval1's time limit
+        assert 0.0 <= run["travel_distance_m"] <= 0.22 * run["travel_time_s"] + 0.1
+        assert run["outcome"] == "done" or run["outcome"].split(" at destination ")[0] in (
+            "collision", "time-out")
+    # Return = 150 per destination + 500 x straight-line progress (+ -200 on a collision).
+    assert report["final_return_mean"] <= 6 * 150 + 500 * 14
+    assert plot.stat().st_size > 10_000
