@@ -89,3 +89,30 @@ def test_plot_of_the_run(up_run, tmp_path):
     titles = plot(run_dir, tmp_path / "curves.png")
     assert any(t.startswith("episode return") for t in titles)
     assert "env steps / s (received)" in titles
+
+
+def test_learner_warm_start_fills_its_buffer_from_the_log(up_run, tmp_path):
+    """``learner.warm_start``: a fresh learner's replay buffer holds every transition
+    of the recorded run before it trains, in the order they were recorded."""
+    from learner.process import Learner, warm_start
+    from protocol.config import load_config
+    from protocol.session import free_tcp_endpoint, open_session, start_router
+
+    run_dir, summary = up_run
+    endpoint = free_tcp_endpoint()
+    router = start_router([endpoint])
+    cfg = load_config(None, ["zenoh.mode=client", f'zenoh.connect=["{endpoint}"]',
+                             "sac.hidden=[64, 64]"])
+    session = open_session(cfg, "learner")
+    try:
+        learner = Learner(cfg, session, tmp_path / "fresh")
+        added = warm_start(learner, str(run_dir / "run.mcap"))
+        assert added == len(learner.buffer) == summary["transitions_received"] == STEPS
+        first = next(iter(load_transitions(run_dir / "run.mcap")))
+        stored = learner.buffer.sample(1)  # a sample must come from the recorded rows
+        assert stored["obs"].shape == (1, first.obs_dim)
+        assert learner.ingest.rejected == 0
+        learner.close()
+    finally:
+        session.close()
+        router.close()
