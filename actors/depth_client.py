@@ -1,10 +1,10 @@
 """The actor's side of the depth service: a :class:`~actors.sensors.DepthBackend` that
 asks ``zenav/<run>/depth/infer`` for the pseudo-laser of each camera frame.
 
-When the service does not answer (no depth service on the network yet, or no reply
-within ``depth.timeout_s``) the client logs a clear line ("depth service not answering;
-waiting"), waits and asks again with the same frame, for as long as it takes: an
-observation is never invented. A ``stop`` event ends the wait (it raises
+When the service does not answer (no depth service on the network yet, one that
+stopped with the frame still queued, or no reply within ``depth.timeout_s``) the client
+logs a clear line ("depth service not answering; waiting"), waits and asks again with
+the same frame, for as long as it takes: an observation is never invented. A ``stop`` event ends the wait (it raises
 :class:`DepthServiceStopped`) so that the actor can still shut down. A reply that says
 the frame is bad, or that does not fit this run (another number of beams), raises
 :class:`DepthServiceError`: asking again would give the same answer.

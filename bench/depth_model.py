@@ -1,7 +1,7 @@
 """Size and CPU speed of the depth network variants (the figures behind the "small"
 default). Prints ONE JSON object.
 
-    python -m depth_service.model_stats [--threads 1] [--repeats 10]
+    python bench/depth_model.py [--threads 1] [--repeats 10]
 
 Per variant: parameters, fp32 checkpoint size (MB), input size, and the median forward
 time (ms, inference mode, random input at the variant's input size) at batch 1 and 8,

@@ -1,5 +1,6 @@
 """zenav's depth service: monodepth2-style depth network, pseudo-laser extraction,
-depth training on simulator frames (and, later, the batching Zenoh service).
+depth training on simulator frames, and the batching Zenoh service
+(:mod:`depth_service.service`: ``DepthService``, spawn target ``run_depth_service``).
 
 Public API::
 

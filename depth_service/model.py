@@ -9,7 +9,7 @@ Variants (same block structure, see :data:`VARIANTS`):
   128 x 96, the simulator camera's own resolution (``env.camera_width`` x
   ``env.camera_height``), so no detail is invented or thrown away by resizing.
   Measured on this project's 2-core CPU (torch 2.13, 1 thread,
-  ``python -m depth_service.model_stats``): 0.90 M parameters vs 14.3 M; forward
+  ``python bench/depth_model.py``): 0.90 M parameters vs 14.3 M; forward
   5 ms vs 181 ms for one frame, 25 ms vs 1.7 s for a batch of 8 (~35-70x the frames/s),
   which makes training on thousands of simulator frames and serving several actors
   practical on a CPU-only machine. Its fp32 checkpoint is 3.6 MB (the issue ships

@@ -8,9 +8,9 @@ It serves the queryable ``zenav/<run>/depth/infer`` (query ``depth_request``, re
    camera size (``env.camera_width`` x ``env.camera_height``) gets a ``depth_reply``
    with ``error`` set. Both are counted per reason and logged now and then; valid
    requests go into a queue *with their Query object*.
-2. one worker thread batches: it takes the oldest request, then waits for more until
-   the batch holds ``depth.max_batch`` frames, or ``depth.max_wait_ms`` passed since the
-   first arrived, or every actor seen in the last ``ACTIVE_WINDOW_S`` has a frame in it
+2. one worker thread batches: it opens a batch with the oldest request, then waits for
+   more until the batch holds ``depth.max_batch`` frames, or ``depth.max_wait_ms`` passed
+   since it opened, or every actor seen in the last ``ACTIVE_WINDOW_S`` has a frame in it
    (an actor waits for its reply before it sends the next frame, so no more can come:
    waiting longer would only add latency); it then takes whatever else is queued, up to
    ``max_batch``, without waiting.
@@ -109,6 +109,7 @@ class DepthService:
         self.laser = PseudoLaser(model, e.camera_hfov_deg, e.n_beams, e.range_min_m,
                                  e.range_max_m, band=d.row_band, device=d.device)
         self.laser(np.zeros(self.frame_shape, np.uint8))  # warm-up: first query pays nothing
+        self._threads = torch.get_num_threads()  # the process's setting (depth.threads)
         self.stats = ServiceStats()
         self._lock = threading.Lock()  # stats and _last_seen, shared with Zenoh threads
         self._last_seen: dict[int, float] = {}
@@ -178,7 +179,10 @@ class DepthService:
 
     def _collect(self, first: _Pending) -> list[_Pending]:
         batch, target = [first], self._expected_batch()
-        deadline = first.arrived + self.max_wait_s
+        # from when the batch opens, not from the first frame's arrival: frames that queued
+        # during the last forward pass must not close the batch before the others, who
+        # just got their replies, can send their next frames
+        deadline = time.monotonic() + self.max_wait_s
         while len(batch) < target:
             remaining = deadline - time.monotonic()
             try:
@@ -219,6 +223,8 @@ class DepthService:
                                              model_ms=model_ms, disparity=row))
 
     def _serve(self) -> None:
+        # OpenMP's thread count is per thread: a new thread would use every core again
+        torch.set_num_threads(self._threads)
         while not self._stop.is_set():
             try:
                 first = self._queue.get(timeout=POLL_S)
@@ -264,21 +270,21 @@ class DepthService:
     # -- lifetime -----------------------------------------------------------------------
 
     def close(self) -> None:
-        """Stop taking queries, finish the batch in progress, fail what is still queued,
-        publish the last metrics and undeclare everything (the session stays open)."""
+        """Stop taking queries, finish the batch in progress, finalise what is still
+        queued without an answer (an actor's client then asks again, as when no service
+        runs), publish the last metrics and undeclare everything (the session stays
+        open)."""
         try:
             self._queryable.undeclare()
         except Exception:  # the session may already be closing
             pass
         self._stop.set()
         self._worker.join(timeout=30.0)
-        while True:
+        while True:  # finalised unanswered: the askers' clients ask again (another service)
             try:
-                p = self._queue.get_nowait()
+                self._queue.get_nowait().query.drop()
             except queue.Empty:
                 break
-            self._finish(p.query, DepthReply.failure(p.request.actor_id, p.request.frame_id,
-                                                     "depth service stopping"))
         try:
             self.publish_metrics()
         except Exception:  # a closing session: the last metrics are lost, nothing else

@@ -253,6 +253,9 @@ def test_shipped_model_beats_a_fixed_threshold_on_unseen_worlds():
     e = cfg.env
     result = evaluate_depth(model, data["rgb"], data["depth"], e.camera_hfov_deg, e.n_beams,
                             e.range_min_m, e.range_max_m, true_ranges=data["laser"])
-    assert result["laser"]["mae_m"] < 0.25
-    assert result["laser"]["abs_rel"] < 0.15
-    assert result["image"]["a1"] > 0.8
+    # shipped model here: mae 0.14 m, abs rel 0.096, image abs rel 0.052, a1 0.956 (the
+    # 600-step pilot: 0.32 m / 0.25; random weights: > 1 m)
+    assert result["laser"]["mae_m"] < 0.20
+    assert result["laser"]["abs_rel"] < 0.14
+    assert result["image"]["abs_rel"] < 0.08
+    assert result["image"]["a1"] > 0.92

@@ -59,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from actors.dataset import render_depth_dataset
+    from depth_service.losses import range_metrics
     from depth_service.monodepth2_io import load_configured_model, load_depth_weights
     from depth_service.train import evaluate_depth
     from protocol.config import load_config
@@ -84,15 +85,12 @@ def run(args: argparse.Namespace) -> int:
                  for k, name in enumerate(data["world_names"])}
     pred_ranges = _pseudo_laser(model, data["rgb"], cfg, band)
     inside = data["laser"] < e.range_max_m
-    from depth_service.losses import range_metrics
-
     laser = everything["laser"]
     result: dict[str, Any] = {
         "mae_m": laser["mae_m"], "abs_rel": laser["abs_rel"],
         "frac_within_10pct": laser["frac_within_10pct"], "n_frames": everything["n_frames"],
         "n_ranges": laser["n_ranges"], "image": everything["image"],
-        "laser_true_below_max": range_metrics(
-            np.minimum(pred_ranges[inside], e.range_max_m), data["laser"][inside]),
+        "laser_true_below_max": range_metrics(pred_ranges[inside], data["laser"][inside]),
         "per_world": {name: {"n_frames": r["n_frames"], **r["laser"], "image": r["image"]}
                       for name, r in per_world.items()},
         "targets": TARGETS,
@@ -149,8 +147,7 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
                 np.linspace(0, np.sum(data["world"] == k) - 1, per_world + 2)[1:-1].astype(int)]]
     pred = predict_depth(model, data["rgb"][rows])
     angles = beam_angles(e.n_beams, e.camera_width, e.camera_hfov_deg)
-    fig, axes = plt.subplots(len(rows), 4, figsize=(15, 2.9 * len(rows)), squeeze=False,
-                             gridspec_kw={"width_ratios": [1, 1, 1, 0.8]})
+    fig, axes = plt.subplots(len(rows), 4, figsize=(15, 3.2 * len(rows)), squeeze=False)
     for r, (i, ax) in enumerate(zip(rows, axes)):
         name = str(data["world_names"][data["world"][i]])
         true_depth = np.where(np.isfinite(data["depth"][i]), data["depth"][i], np.nan)
@@ -166,15 +163,17 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
         ax[1].set_title("predicted disparity", fontsize=9)
         ax[2].set_title("true depth (white: no surface)", fontsize=9)
         x, y, yaw = (float(v) for v in data["pose"][i])
-        draw_map(ax[3], load_scenario(name))
+        scn = load_scenario(name)
+        draw_map(ax[3], scn)
         lines = []
         for ranges, style, label in ((data["laser"][i], "o-", "laser (truth)"),
                                      (pred_ranges[i], "x--", "pseudo-laser")):
             px, py = x + ranges * np.cos(yaw + angles), y + ranges * np.sin(yaw + angles)
             lines += ax[3].plot(px, py, style, ms=4, lw=0.9, label=label, zorder=5)
         ax[3].plot([x], [y], "k^", ms=6, zorder=6)
-        reach = e.range_max_m + 0.3
-        ax[3].set_xlim(x - reach, x + reach), ax[3].set_ylim(y - reach, y + reach)
+        (hx, hy), reach = scn.half_extent, e.range_max_m + 0.3  # the laser's reach, in the arena
+        ax[3].set_xlim(max(x - reach, -hx - 0.2), min(x + reach, hx + 0.2))
+        ax[3].set_ylim(max(y - reach, -hy - 0.2), min(y + reach, hy + 0.2))
         ax[3].set_aspect("equal")
         err = np.abs(pred_ranges[i] - data["laser"][i]).mean()
         ax[3].set_title(f"top-down, mean |error| {err:.2f} m", fontsize=9)
