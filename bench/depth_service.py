@@ -10,6 +10,8 @@ full ResNet-18 at 640 x 192 with random weights: speed does not depend on them):
   in-process Zenoh router to the :class:`DepthService` in this process, which batches
   them (``depth.max_batch`` = 8, ``max_wait_ms`` = 5);
 - ``<model>_service_4_actors_unbatched_frames_per_s``: the same with max_batch = 1;
+- ``*_forward_ms``: one forward pass, bare and inside the service (its mean batch), to
+  tell transport gaps from a slower model (machine contention) in the overhead;
 - ``ratio_service_to_bare_<k>_actors_<model>`` = service / bare at batch k (what the
   service could at best do with k one-frame-at-a-time askers; target >= 0.85, i.e.
   overhead <= 15 %), and ``ratio_batched_to_unbatched_4_actors_<model>`` (target >= 1.5).
@@ -132,7 +134,11 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int) -> dict[st
             for q in commands[:k]:
                 q.put(("run", window, start_at))
             fps = sum(results.get(timeout=120)[1] for _ in range(k))
-            mean_batch = service.stats.frames / max(service.stats.batches, 1)
+            st = service.stats
+            mean_batch = st.frames / max(st.batches, 1)
+            tag = "" if max_batch > 1 else "_unbatched"
+            record(f"{name}_service_{k}_actors{tag}_forward_ms",
+                   1000 * st.model_s / max(st.batches, 1))
         finally:
             service.close()
         return fps, mean_batch
@@ -149,7 +155,9 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int) -> dict[st
             results.get(timeout=120)
         for _ in range(rounds):  # interleaved, so that load changes hit every figure
             for k in ACTOR_COUNTS:
-                record(f"{name}_bare_b{k}_frames_per_s", bare_frames_per_s(laser, frames, k, window))
+                bare = bare_frames_per_s(laser, frames, k, window)
+                record(f"{name}_bare_b{k}_frames_per_s", bare)
+                record(f"{name}_bare_b{k}_forward_ms", 1000 * k / bare)
                 fps, mean_batch = through_service(k, 8)
                 record(f"{name}_service_{k}_actors_frames_per_s", fps)
                 record(f"{name}_service_{k}_actors_mean_batch", mean_batch)

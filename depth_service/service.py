@@ -81,6 +81,7 @@ class ServiceStats:
     rejected: int = 0
     reject_reasons: Counter = field(default_factory=Counter)
     batch_sizes: Counter = field(default_factory=Counter)  # size -> batches
+    model_s: float = 0.0  # forward passes, in all
     wait_ms: list[float] = field(default_factory=list)  # this period, per frame
     model_ms: list[float] = field(default_factory=list)  # this period, per batch
 
@@ -217,6 +218,7 @@ class DepthService:
             s.batches += 1
             s.batch_sizes[len(batch)] += 1
             s.model_ms.append(model_ms)
+            s.model_s += model_ms / 1000.0
             s.wait_ms.extend(1000.0 * (start - p.arrived) for p in batch)
         for p, r, row in zip(batch, ranges, disp):
             self._finish(p.query, DepthReply(p.request.actor_id, p.request.frame_id, r,
