@@ -11,7 +11,9 @@ final accounting.
 
 Measured:
 - env steps/s of the whole system (sum over actors, from their metrics; a restarted
-  actor's count is banked) before vs during faults, and their ratio;
+  actor's count is banked) before vs during faults, and their ratio; the same for the
+  learner's updates/s (the training that really happens: actors act on, unthrottled,
+  while no learner is up, and those transitions are lost);
 - transitions sent / received / lost (``zenav up``'s summary), sequence gaps, rejections;
 - actor kills and restarts, learner kills and restarts survived (a new learner
   incarnation that goes on updating from its checkpoint's count);
@@ -147,11 +149,14 @@ class Watch:
         self.session.close()
 
 
-def rate(watch: Watch, seconds: float, stop: threading.Event) -> float:
-    """Env steps/s of the whole system over the next ``seconds`` (cut short by stop)."""
-    s0, t0 = watch.env_steps(), time.monotonic()
+def rate(watch: Watch, seconds: float, stop: threading.Event) -> tuple[float, float]:
+    """Env steps/s of the whole system and learner updates/s over the next ``seconds``
+    (cut short by stop)."""
+    s0, u0, t0 = watch.env_steps(), watch.learner.get("updates", 0), time.monotonic()
     stop.wait(seconds)
-    return (watch.env_steps() - s0) / max(time.monotonic() - t0, 1e-9)
+    elapsed = max(time.monotonic() - t0, 1e-9)
+    return ((watch.env_steps() - s0) / elapsed,
+            (watch.learner.get("updates", 0) - u0) / elapsed)
 
 
 def memory_report(watch: Watch, warm_s: float) -> dict[str, Any]:
@@ -280,10 +285,13 @@ def main() -> None:
         startup_s = time.monotonic() - t_start
         stop.wait(SETTLE_S)
         left = total_s - (time.monotonic() - t_start)
-        before = rate(watch, max(left / 4, 20.0), stop)
+        before, updates_before = rate(watch, max(left / 4, 20.0), stop)
         fault_end = t_start + total_s
         learner_kill_at = time.monotonic() + (fault_end - time.monotonic()) / 2
         steps0, t0 = watch.env_steps(), time.monotonic()
+        updates_done = 0  # by the learner incarnations of the fault window
+        updates_seen, incarnation = watch.learner.get("updates", 0), watch.learner.get(
+            "incarnation")
         next_kill = time.monotonic()
         incarnations_at_kill = None
         while time.monotonic() < fault_end and up.poll() is None:
@@ -304,7 +312,13 @@ def main() -> None:
                 os.kill(watch.pids["learner"], signal.SIGKILL)
                 kills["learner"] += 1
             time.sleep(0.2)
+            m = watch.learner
+            if m.get("incarnation") != incarnation:  # restarted: counts from its checkpoint
+                incarnation, updates_seen = m.get("incarnation"), m.get("resumed_updates", 0)
+            updates_done += m.get("updates", 0) - updates_seen
+            updates_seen = m.get("updates", 0)
         during = (watch.env_steps() - steps0) / max(time.monotonic() - t0, 1e-9)
+        updates_during = updates_done / max(time.monotonic() - t0, 1e-9)
         # Survived: a new learner incarnation came up after the kill and trained on.
         learner_survived = int(
             incarnations_at_kill is not None and len(watch.incarnations) > incarnations_at_kill
@@ -314,6 +328,10 @@ def main() -> None:
             "env_steps_per_s_before_faults": round(before, 1),
             "env_steps_per_s_during_faults": round(during, 1),
             "ratio_steps_during_to_before_faults": round(during / before, 3) if before else 0.0,
+            "learner_updates_per_s_before_faults": round(updates_before, 1),
+            "learner_updates_per_s_during_faults": round(updates_during, 1),
+            "ratio_updates_during_to_before_faults": round(updates_during / updates_before, 3)
+            if updates_before else 0.0,
             "actor_kills": kills["actor"], "learner_kills": kills["learner"],
             "learner_incarnations": len(watch.incarnations),
             "learner_restarts_survived": learner_survived,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import re
 import signal
 import threading
 import time
@@ -148,7 +149,7 @@ class Observer:
         while not condition():
             if time.monotonic() - t0 > timeout_s:
                 learner = {k: v for k, v in self.latest.get("learner", {}).items()
-                           if not k.startswith(("actor", "critic", "actor_"))}
+                           if not re.match(r"actor\d+_", k)}  # totals, not per actor
                 raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}; "
                                      f"learner metrics: {learner}; alive: "
                                      f"{self._watcher.members()}")
@@ -186,7 +187,6 @@ def observe(connect: str, run: str, out: str) -> None:
     per-actor ``actor<i>_received`` / ``_lost`` values. Runs until SIGTERM (a process of
     its own, e.g. inside a network namespace)."""
     import json
-    import re
 
     cfg = fast_config(run, [connect])
     stop = threading.Event()
