@@ -45,7 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def flag_overrides(args: argparse.Namespace) -> list[str]:
     """The ``--set`` equivalents of the convenience flags (flags win over --set)."""
-    out = list(args.overrides)
+    # --obs camera means the paper's proposal: ranges from the depth service (a
+    # --set env.depth_backend=oracle still wins, coming later).
+    out = ["env.depth_backend=service"] if args.obs == "camera" else []
+    out += list(args.overrides)
     for flag, key in (("actors", "actors.count"), ("obs", "env.obs"),
                       ("algo", "learner.algo"), ("world", "env.world"),
                       ("run_dir", "run.run_dir")):
