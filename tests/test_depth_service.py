@@ -28,8 +28,8 @@ from protocol.camera import depth_to_ranges
 from protocol.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (DepthRequest, Metrics, decode_depth_reply, decode_metrics)
-from protocol.session import (AliveWatcher, free_tcp_endpoint, open_session, query_one,
-                              start_router, wait_for)
+from protocol.session import (AliveWatcher, open_session, query_one,
+                              wait_for)
 
 torch.set_num_threads(1)
 RUN = "depthtest"
@@ -76,12 +76,6 @@ def make_config(endpoint: str, **depth: object) -> RunConfig:
     return cfg
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = free_tcp_endpoint()
-    session = start_router([endpoint])
-    yield endpoint
-    session.close()
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 
 import msgpack
 import numpy as np
@@ -21,8 +20,7 @@ from protocol.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch, decode_weights
 from protocol.policy import ExportedPolicy
-from protocol.session import (free_tcp_endpoint, open_session, query_one, start_router,
-                              transitions_publisher, wait_for)
+from protocol.session import (open_session, query_one, transitions_publisher, wait_for)
 
 RUN = "learnertest"
 KEYS = Keys(RUN)
@@ -52,12 +50,6 @@ def batch(actor_id: int, seq: int, n: int = 16, first_step: int | None = None,
     return TransitionBatch(**fields)
 
 
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    ep = free_tcp_endpoint()
-    router = start_router([ep])
-    yield ep
-    router.close()
 
 
 @pytest.fixture

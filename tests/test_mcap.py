@@ -42,8 +42,8 @@ from protocol.messages import (
     DepthRequest, EpisodeStats, Metrics, TransitionBatch, decode, decode_transitions,
 )
 from protocol.session import (
-    declare_publisher, episodes_publisher, free_tcp_endpoint, metrics_publisher,
-    open_session, start_router, transitions_publisher, wait_for,
+    declare_publisher, episodes_publisher, metrics_publisher,
+    open_session, transitions_publisher, wait_for,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,12 +65,6 @@ def _batch(rng: np.random.Generator, actor: int, seq: int) -> TransitionBatch:
         ranges_m=rng.uniform(0.12, 3.5, (n, 10)))
 
 
-@pytest.fixture(scope="module")
-def endpoint():
-    ep = free_tcp_endpoint()
-    router = start_router([ep])
-    yield ep
-    router.close()
 
 
 def _cfg(endpoint: str, *extra: str):

@@ -37,12 +37,6 @@ def config(endpoint: str, mode: str = "client") -> RunConfig:
     return cfg
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = free_tcp_endpoint()
-    session = start_router([endpoint])
-    yield endpoint
-    session.close()
 
 
 @pytest.fixture(params=["client", "peer"])
