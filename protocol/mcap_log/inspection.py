@@ -214,7 +214,7 @@ def format_text(ins: Inspection) -> str:
                          f"{a.missing_batches:>7}  {a.duplicates:>4}  {a.episodes:>8}  "
                          f"{ret:>11}  {a.goals:>5}  {outcomes}")
             if a.gaps:
-                lines.append(f"       gaps (seq): " + ", ".join(
+                lines.append("       gaps (seq): " + ", ".join(
                     f"{lo}" if lo == hi else f"{lo}-{hi}" for lo, hi in a.gaps))
     if ins.metrics:
         lines.append("")
