@@ -2,7 +2,9 @@
 the router are SIGKILLed and restarted, and hostile payloads hit every key the learner
 listens to. Each test checks that the run goes on by itself and that the accounting
 says what happened. Processes are started with the ``spawn`` context
-(:mod:`test_faults_harness`); every test kills what it started, even on failure.
+(:mod:`test_faults_harness`); every test kills what it started, even on failure. Tests
+that do not restart the router share the in-process one of ``conftest.router`` (each
+test has its own run name, so its own key space).
 """
 
 from __future__ import annotations
@@ -22,22 +24,13 @@ from learner import make_agent
 from learner.replay import ReplayBuffer
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch, decode_weights
-from protocol.session import (free_tcp_endpoint, open_session, query_one, start_router,
+from protocol.session import (free_tcp_endpoint, open_session, query_one,
                               transitions_publisher, wait_matching)
 from protocol.spaces import ACT_DIM, obs_dim
 from test_faults_harness import Observer, Roles, fast_config
 
 BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK}  # lossless session.put
 STARTUP_S = 90  # a role's first metrics, on a loaded 2-core machine
-
-
-@pytest.fixture
-def router():
-    """An in-process router on a free loopback port (for tests that do not restart it)."""
-    endpoint = free_tcp_endpoint()
-    session = start_router([endpoint])
-    yield endpoint
-    session.close()
 
 
 def received(obs: Observer, actor_id: int) -> int:
