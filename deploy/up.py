@@ -164,7 +164,8 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
     per_actor = math.ceil(steps / count) if steps else None
     actor_names = [f"actor-{cfg.actors.first_id + i}" for i in range(count)]
     try:
-        sup.add("learner", run_learner, toml, str(run_dir))
+        # A learner that dies is restarted: it resumes from its newest checkpoint.
+        sup.add("learner", run_learner, toml, str(run_dir), restart=True)
         if cfg.recorder.enabled:
             from protocol.mcap_log.recorder import run_recorder
 
@@ -292,6 +293,8 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
         # of the running system, comparable across actor counts.
         "acting_env_steps_per_s": sum(a["env_steps_per_s"] for a in per_actor.values()),
         "learner_updates_per_s": float(learner.get("updates_per_s_mean", 0.0)),
-        "actor_restarts": sum(c.restarts for c in sup.children),
+        "actor_restarts": sum(c.restarts for c in sup.children
+                              if c.name.startswith("actor-")),
+        "learner_restarts": sum(c.restarts for c in sup.children if c.name == "learner"),
         "per_actor": per_actor, "checkpoint": learner.get("checkpoint"),
     }
