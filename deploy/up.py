@@ -281,7 +281,7 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
         "algo": cfg.learner.algo, "world": cfg.env.world, "actors": cfg.actors.count,
         "env_steps": env_steps, "updates": updates,
         "transitions_sent": sent, "transitions_received": received,
-        "transitions_lost": max(0, sent - received - int(learner.get("rejected_rows", 0))),
+        "transitions_lost": max(0, sent - received),
         "transitions_rejected": int(learner.get("transitions_rejected", 0)),
         "sequence_gaps": int(learner.get("sequence_gaps", 0)),
         "weight_versions": int(learner.get("weight_versions", 0)),

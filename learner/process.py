@@ -11,7 +11,8 @@ Loop, top to bottom (:meth:`Learner.run`):
    rate limiter; the learner itself always drains, so nothing waits in the transport);
 3. every ``broadcast_every`` updates publish the policy on ``weights`` (versioned by the
    update count) and keep it for ``weights/latest`` queries (late joiners);
-4. every second publish ``metrics/learner``; every ``checkpoint_every_s`` checkpoint.
+4. every METRICS_PERIOD_S publish ``metrics/learner`` (also the actors' receipts); every
+   ``checkpoint_every_s`` checkpoint.
 
 A message that fails validation is counted (per actor and per reason), logged once in a
 while, and never reaches the replay buffer.
