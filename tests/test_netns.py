@@ -173,16 +173,21 @@ def test_learner_and_actors_on_two_hosts_survive_a_link_cut(two_hosts, tmp_path,
         time.sleep(cut_s)
         _ip("-n", ns_b, "link", "set", veth_b, "up")
         restored_ns = time.time_ns()
+        def resumed_rows(rows: list[dict]) -> list[dict]:
+            """Learner reports received after the restore showing new transitions (what
+            was in flight at the cut can arrive during it: that is not a resumption)."""
+            return [r for r in rows if r["component"] == "learner"
+                    and r["got_ns"] > restored_ns
+                    and r["transitions_received"] > before["transitions_received"]]
+
         rows = wait_rows(metrics, lambda r: received(r) > received([before]) + 400
-                         and newest(r, "learner")["updates"] > before["updates"] + 40, 60,
-                         "training to resume after the cut", hosts)
+                         and newest(r, "learner")["updates"] > before["updates"] + 40
+                         and resumed_rows(r), 60, "training to resume after the cut", hosts)
         # Every actor stream is back, and the stall is over within seconds of the restore.
         after = newest(rows, "learner")
         assert after["actor0_received"] > before["actor0_received"]
         assert after["actor1_received"] > before["actor1_received"]
-        learner_rows = [r for r in rows if r["component"] == "learner"]
-        resumed = next(r for r in learner_rows if r["got_ns"] > restored_ns
-                       and r["transitions_received"] > before["transitions_received"])
+        resumed = resumed_rows(rows)[0]
         stall_s = (resumed["got_ns"] - cut_ns) / 1e9
         # Stop the actors (they flush and wait for the learner's receipt), then the learner:
         # the final counts reconcile exactly.
