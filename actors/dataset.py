@@ -3,8 +3,8 @@
 :func:`render_depth_dataset` renders RGB frames, their true z-depth and the true laser
 ranges along the pseudo-laser's beams from random collision-free poses in a list of
 worlds, with domain randomisation (colours, textures, lighting, shadows) so that a
-network trained on them does not learn one world's look. :func:`random_scenario` builds
-random layouts (arena size, wall height, interior walls, boxes, cylinders) to add to the
+network trained on them does not learn one world's look. ``actors.layouts.random_scenario``
+builds random layouts (arena size, wall height, interior walls, boxes, cylinders) to add to the
 training worlds; the evaluation worlds ``eval1`` / ``eval2`` are kept for ``zenav
 depth-eval`` and never rendered for training.
 
@@ -37,10 +37,10 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
-from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario, parse_scenario
+from actors.layouts import random_scenario
+from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.sensors import CAMERA_FAR_M
 from actors.sim import NavWorld
-from actors.textures import TEXTURE_NAMES
 from protocol.config import RunConfig
 
 TRAIN_WORLDS = ("env1", "env2")
@@ -103,66 +103,6 @@ def sample_poses(scn: Scenario, n: int, rng: np.random.Generator,
         filled += len(pts)
     raise RuntimeError(f"{scn.source}: found only {filled} of {n} poses with "
                        f"{START_CLEARANCE_M} m clearance")
-
-
-def random_scenario(rng: np.random.Generator, name: str = "random") -> Scenario:
-    """A random training layout, validated like a scenario file.
-
-    A walled arena of 4-10 m per side (walls 0.4-1.5 m tall), 0-3 interior walls, 2-12
-    boxes (0.15-1.5 m wide, 0.3-1.5 m tall, any yaw) and 0-6 cylinders (radius
-    0.08-0.5 m); every obstacle keeps 0.5 m from the start. Colours and textures are
-    random too (and are randomised again per frame by the renderer).
-    """
-    sx, sy = (float(v) for v in rng.uniform(4.0, 10.0, 2))
-    hx, hy = sx / 2, sy / 2
-    wall_h = float(rng.uniform(0.4, 1.5))
-
-    def colour() -> list[float]:
-        return [round(float(v), 3) for v in rng.uniform(0.15, 1.0, 3)]
-
-    def texture() -> dict[str, str]:
-        return {"texture": str(rng.choice(TEXTURE_NAMES))} if rng.random() < 0.7 else {}
-
-    start = (float(rng.uniform(-hx + 0.5, hx - 0.5)), float(rng.uniform(-hy + 0.5, hy - 0.5)))
-
-    def clear_of_start(x: float, y: float, radius: float) -> bool:
-        return math.dist((x, y), start) - radius >= 0.5
-
-    walls, boxes, cylinders = [], [], []
-    for _ in range(int(rng.integers(0, 4))):
-        length, ang = rng.uniform(1.0, 4.0), rng.choice([0.0, math.pi / 2, rng.uniform(0, math.pi)])
-        cx, cy = rng.uniform(-hx + 0.5, hx - 0.5), rng.uniform(-hy + 0.5, hy - 0.5)
-        a = np.clip([cx - length / 2 * math.cos(ang), cy - length / 2 * math.sin(ang)], [-hx, -hy], [hx, hy])
-        b = np.clip([cx + length / 2 * math.cos(ang), cy + length / 2 * math.sin(ang)], [-hx, -hy], [hx, hy])
-        t = np.linspace(0, 1, 20)[:, None]
-        if np.linalg.norm(b - a) > 0.3 and all(clear_of_start(*p, 0.05) for p in (1 - t) * a + t * b):
-            walls.append({"from": a.tolist(), "to": b.tolist(), "color": colour(), **texture()})
-    for _ in range(int(rng.integers(2, 13))):
-        w, d = rng.uniform(0.15, 1.5, 2)
-        r = math.hypot(w, d) / 2
-        cx, cy = rng.uniform(-hx + r, hx - r), rng.uniform(-hy + r, hy - r)
-        if clear_of_start(cx, cy, r):
-            boxes.append({"center": [float(cx), float(cy)],
-                          "size_m": [float(w), float(d), float(rng.uniform(0.3, 1.5))],
-                          "yaw_deg": float(rng.uniform(0, 180)), "color": colour(), **texture()})
-    for _ in range(int(rng.integers(0, 7))):
-        r = float(rng.uniform(0.08, 0.5))
-        cx, cy = rng.uniform(-hx + r, hx - r), rng.uniform(-hy + r, hy - r)
-        if clear_of_start(cx, cy, r):
-            cylinders.append({"center": [float(cx), float(cy)], "radius_m": r,
-                              "height_m": float(rng.uniform(0.3, 1.5)), "color": colour(),
-                              **texture()})
-    data: dict[str, Any] = {
-        "name": name, "description": "random training layout (depth dataset)",
-        "arena": {"size_m": [sx, sy], "wall_height_m": wall_h, "wall_color": colour(),
-                  "floor_color": colour(),
-                  **{f"{k}_texture": str(rng.choice(TEXTURE_NAMES)) for k in ("wall", "floor")}},
-        "start": {"x": start[0], "y": start[1], "yaw_deg": float(rng.uniform(-180, 180))},
-        "goal_region": {"x": [-hx, hx], "y": [-hy, hy], "clearance_m": START_CLEARANCE_M,
-                        "min_distance_m": 0.0},
-        "walls": walls, "boxes": boxes, "cylinders": cylinders,
-    }
-    return parse_scenario(data, f"<{name}>", default_name=name)
 
 
 def training_worlds(n_random: int, seed: int) -> list[WorldSpec]:

@@ -25,7 +25,11 @@ step; else ``c_r (d_t - d_{t+1})``.
 
 Episodes. Training worlds (a ``[goal_region]``): on arrival a new random goal is drawn and
 the episode goes on; a collision terminates; ``max_episode_steps`` truncates; reset puts
-the robot at its start (plus uniform ``start_jitter_m``). Evaluation worlds (a
+the robot at its start (plus uniform ``start_jitter_m``). With ``env.random_layouts = p``
+a share p of the episodes is played in a freshly generated office-like layout
+(:func:`actors.layouts.room_layout`: random start, goals only where the robot can drive)
+instead of the training world, the obstacle randomisation that makes policies transfer
+to the evaluation offices. Evaluation worlds (a
 ``[route]``): destinations in order; the run terminates after the last one or on a
 collision and is truncated at the time limit (``route.time_limit_s`` if the scenario sets
 it, else ``max_episode_steps``). The limit counts control steps since the reset.
@@ -48,6 +52,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from actors.layouts import Reachable, room_layout
 from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.sensors import DepthBackend, OracleDepth
 from actors.sim import NavWorld
@@ -106,6 +111,10 @@ class NavEnv(gym.Env):
         self.scenario: Scenario = load_scenario(world)
         self.depth_backend = self._make_backend(depth_backend)
         self.world = NavWorld(self.scenario, cfg, gui=gui)
+        # The configured world, and the random layout of the current episode (if any).
+        self._base = (self.scenario, self.world)
+        self._layout_world: NavWorld | None = None
+        self._reachable: Reachable | None = None
 
         n = cfg.n_beams
         low = np.concatenate([np.zeros(n + 1), [-1.0, -1.0, -1.0]]).astype(np.float32)
@@ -150,6 +159,7 @@ class NavEnv(gym.Env):
         """Put the robot at its start (plus jitter) and pick the first goal.
         ``options={"goal": (x, y)}`` fixes the first goal of a training world."""
         super().reset(seed=seed)
+        self._pick_world()
         s = self.scenario.start
         x, y = self._sample_start(s.x, s.y)
         self.world.reset(x, y, s.yaw)
@@ -215,7 +225,9 @@ class NavEnv(gym.Env):
         return self.world.camera_frame()[0]
 
     def close(self) -> None:
-        self.world.close()
+        self._base[1].close()
+        if self._layout_world is not None:
+            self._layout_world.close()
 
     # ------------------------------------------------------------------ helpers
     def _ranges(self) -> np.ndarray:
@@ -261,11 +273,29 @@ class NavEnv(gym.Env):
                              self.np_random.uniform(*g.y, _GOAL_TRIES)], axis=1)
             ok = ((scn.clearance(cand) >= g.clearance)
                   & (np.hypot(cand[:, 0] - x, cand[:, 1] - y) >= g.min_distance))
+            if self._reachable is not None:
+                ok &= self._reachable(cand)
             if ok.any():
                 gx, gy = cand[int(np.argmax(ok))]
                 return float(gx), float(gy)
         raise RuntimeError(f"{scn.source}: found no goal in the goal region with "
                            f"{g.clearance} m clearance and {g.min_distance} m from the robot")
+
+    def _pick_world(self) -> None:
+        """Play this episode in the configured world or, with probability
+        ``random_layouts`` (training worlds only), in a new random layout (~20 ms)."""
+        base = self._base[0]
+        if (base.goal_region is None or self.cfg.random_layouts <= 0.0
+                or self.np_random.random() >= self.cfg.random_layouts):
+            self.scenario, self.world = self._base
+            self._reachable = None
+            return
+        scn = room_layout(self.np_random)
+        if self._layout_world is not None:
+            self._layout_world.close()
+        self._layout_world = NavWorld(scn, self.cfg)
+        self.scenario, self.world = scn, self._layout_world
+        self._reachable = Reachable(scn, (scn.start.x, scn.start.y))
 
     def _sample_start(self, x: float, y: float) -> tuple[float, float]:
         j = self.cfg.start_jitter_m

@@ -81,6 +81,10 @@ class EnvSection:
                             "Zenoh, or the ground-truth 'oracle' depth row",
                             choices=("service", "oracle"))
     start_jitter_m: float = _f(0.0, "uniform jitter of the start position", min=0.0)
+    random_layouts: float = _f(0.0, "share of training episodes played in a fresh random "
+                               "office-like layout (rooms, doors, furniture; "
+                               "actors.layouts.room_layout) instead of env.world; 0 = never",
+                               min=0.0, max=1.0)
 
 
 @dataclass
