@@ -30,6 +30,7 @@ import torch
 from learner.agent import Agent
 from learner.replay import ReplayBuffer, ReplayError
 from protocol.config import RunConfig
+from protocol.policy import ExportedPolicy
 
 FORMAT = "zenav-checkpoint/1"
 _NAME = re.compile(r"ckpt-(\d+)\.pt")
@@ -148,6 +149,19 @@ def save_checkpoint(path: str | Path, agent: Agent, buffer: ReplayBuffer | None,
     return path
 
 
+def _read(path: Path, device: str) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: checkpoint not found") from None
+    except Exception as exc:  # torch raises several types for a torn / foreign file
+        raise CheckpointError(f"{path}: not a readable checkpoint ({exc})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a zenav checkpoint (format "
+                              f"{state.get('format') if isinstance(state, dict) else None!r})")
+    return state
+
+
 def load_checkpoint(path: str | Path, agent: Agent, buffer: ReplayBuffer | None = None,
                     restore_rng: bool = True) -> dict[str, Any]:
     """Restore ``agent`` (and ``buffer``, if given and the file has one) from ``path``.
@@ -157,15 +171,7 @@ def load_checkpoint(path: str | Path, agent: Agent, buffer: ReplayBuffer | None 
     observation / action spec or network shape differs from ``agent``'s.
     """
     path = Path(path)
-    try:
-        state = torch.load(path, map_location=agent.device, weights_only=True)
-    except FileNotFoundError:
-        raise CheckpointError(f"{path}: checkpoint not found") from None
-    except Exception as exc:  # torch raises several types for a torn / foreign file
-        raise CheckpointError(f"{path}: not a readable checkpoint ({exc})") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a zenav checkpoint (format "
-                              f"{state.get('format') if isinstance(state, dict) else None!r})")
+    state = _read(path, agent.device)
     _check_spec(path, state["spec"], agent.spec())
     agent.load_state_dict(state["agent"])
     replay_restored = False
@@ -194,3 +200,23 @@ def _check_spec(path: Path, theirs: dict[str, Any], mine: dict[str, Any]) -> Non
     if diff:
         detail = ", ".join(f"{k}: checkpoint {a!r} vs learner {b!r}" for k, (a, b) in diff.items())
         raise CheckpointError(f"{path}: network mismatch: {detail}")
+
+
+def policy_from_checkpoint(path: str | Path) -> tuple[ExportedPolicy, RunConfig]:
+    """The deterministic-acting policy stored in a checkpoint, exported as the learner
+    would at that point (``ExportedPolicy``, version = its update count), and the run
+    configuration it was trained with. Evaluates intermediate checkpoints of a run."""
+    from learner import make_agent
+    from protocol.config import ConfigError, apply_table
+
+    path = Path(path)
+    state = _read(path, "cpu")
+    cfg = RunConfig()
+    try:
+        apply_table(cfg, state["config"], f"{path} (stored config)")
+    except ConfigError as exc:
+        raise CheckpointError(str(exc)) from None
+    spec = state["spec"]
+    agent = make_agent(cfg, int(spec["obs_dim"]), int(spec["act_dim"]), device="cpu")
+    load_checkpoint(path, agent, restore_rng=False)
+    return agent.export_policy(cfg.hash(), version=agent.updates), cfg

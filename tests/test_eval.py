@@ -40,3 +40,29 @@ def test_eval_on_a_shipped_policy(tmp_path):
     # Return = 150 per destination + 500 x straight-line progress (+ -200 on a collision).
     assert report["final_return_mean"] <= 6 * 150 + 500 * 14
     assert plot.stat().st_size > 10_000
+
+
+def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
+    """A checkpoint (or a run folder holding one) evaluates like an exported policy."""
+    import numpy as np
+
+    from deploy.commands.eval import _load_policy
+    from learner import make_agent
+    from learner.checkpoint import checkpoint_path, save_checkpoint
+    from protocol.config import RunConfig
+    from protocol.spaces import ACT_DIM, obs_dim
+
+    cfg = RunConfig()
+    cfg.env.obs = "camera"
+    agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
+    path = save_checkpoint(checkpoint_path(tmp_path, 0), agent, None, {"env_steps": 0}, cfg)
+    policy, found, obs = _load_policy(str(tmp_path))  # the run folder: newest checkpoint
+    assert found == path and obs == "camera"
+    x = np.random.default_rng(0).uniform(-1, 1, (5, obs_dim(cfg.env))).astype(np.float32)
+    expected = agent.export_policy(cfg.hash(), version=0)
+    for row in x:
+        np.testing.assert_allclose(policy.act(row, deterministic=True),
+                                   expected.act(row, deterministic=True), atol=1e-6)
+    (tmp_path / "torn.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit, match="not a readable checkpoint"):
+        _load_policy(str(tmp_path / "torn.pt"))

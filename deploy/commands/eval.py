@@ -19,7 +19,8 @@ from protocol.config import load_config
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True,
-                        help="policy file (.npz) or shipped name (laser-env2, camera-env2, ...)")
+                        help="policy file (.npz), shipped name (laser-env2, camera-env2, ...), "
+                        "checkpoint (.pt) or run folder")
     parser.add_argument("--world", default="eval1", help="eval1, eval2 or a scenario file")
     parser.add_argument("--runs", type=int, default=5, help="runs (seeds seed..seed+runs-1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first run")
@@ -33,13 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from actors.evaluate import eval_config, evaluate, plot_runs, resolve_policy
-    from protocol.policy import ExportedPolicy
+    from actors.evaluate import eval_config, evaluate, plot_runs
 
-    path = resolve_policy(args.policy)
-    policy = ExportedPolicy.load(path)
+    policy, path, trained_obs = _load_policy(args.policy)
     cfg = eval_config(load_config(args.config, args.overrides))
-    cfg.env.obs = args.obs or _trained_obs(path) or cfg.env.obs
+    cfg.env.obs = args.obs or trained_obs or cfg.env.obs
     cfg.env.depth_backend = args.depth
     print(f"evaluating {path.name} ({policy.algo}, version {policy.version}) on "
           f"{args.world}, {cfg.env.obs} observations, {args.runs} runs", flush=True)
@@ -62,6 +61,35 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_policy(spec: str):
+    """(policy, path, obs mode it was trained with or None) from a policy file, a shipped
+    name, a checkpoint (``.pt``) or a run folder (its ``policy.npz``, else its newest
+    checkpoint)."""
+    from actors.evaluate import resolve_policy
+    from protocol.policy import ExportedPolicy
+
+    path = Path(spec)
+    if path.is_dir():
+        if (path / "policy.npz").exists():
+            path = path / "policy.npz"
+        else:
+            from learner.checkpoint import latest_checkpoint
+            ckpt = latest_checkpoint(path)
+            if ckpt is None:
+                raise SystemExit(f"zenav eval: {spec}: a folder without policy.npz or "
+                                 "checkpoints/ckpt-*.pt")
+            path = ckpt
+    if path.suffix == ".pt":
+        from learner.checkpoint import CheckpointError, policy_from_checkpoint
+        try:
+            policy, trained = policy_from_checkpoint(path)
+        except CheckpointError as exc:
+            raise SystemExit(f"zenav eval: {exc}") from None
+        return policy, path, trained.env.obs
+    path = resolve_policy(spec)
+    return ExportedPolicy.load(path), path, _trained_obs(path)
+
+
 def _trained_obs(policy_path: Path) -> str | None:
     """The obs mode recorded next to a shipped policy (``<name>.json``), if any."""
     meta = policy_path.with_suffix(".json")
@@ -76,9 +104,9 @@ def _with_depth_service(cfg, policy, args):
 
     from actors.depth_client import DepthServiceClient
     from actors.evaluate import evaluate
-    from depth_service.service import run_depth_service
     from deploy.supervisor import Supervisor
     from deploy.up import _wait_for_roles
+    from depth_service.service import run_depth_service
     from protocol.session import free_tcp_endpoint, open_session, start_router
 
     endpoint = free_tcp_endpoint()
