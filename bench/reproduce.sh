@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# Regenerates every number in RESULTS.md: trains the five shipped policies with the
+# distributed system (zenav up), evaluates each on both office scenarios (5 runs), draws
+# the learning curves, measures depth accuracy and runs the speed benchmarks; then
+# prints RESULTS.md's tables (bench/results_table.py).
+#
+#   bash bench/reproduce.sh            # full: about 2-3 hours on a 2-core CPU machine
+#   bash bench/reproduce.sh --quick    # smoke run of every step: a few minutes
+#   OUT=somewhere bash bench/reproduce.sh [--quick]   # results folder (default results/)
+#   SHIP=1 bash bench/reproduce.sh     # also copy the trained policies to actors/policies/
+#
+# Env-2 policies train with env.random_layouts=0.75 (three episodes in four in a random
+# office-like layout, see actors/layouts.py): without it a policy learns Env-2 and drives
+# into the first desk of the office scenarios. Env-1 policies train as in the paper.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+QUICK=0
+[[ "${1:-}" == "--quick" ]] && QUICK=1
+OUT=${OUT:-results}
+ZENAV=${ZENAV:-zenav}
+PY=${PY:-python}
+mkdir -p "$OUT"
+
+if (( QUICK )); then
+  ENV2_STEPS=1500 ENV1_STEPS=1500 RUNS=1 FRAMES=20 BENCH=0
+else
+  ENV2_STEPS=150000 ENV1_STEPS=60000 RUNS=5 FRAMES=400 BENCH=1
+fi
+RANDOM_LAYOUTS="--set env.random_layouts=0.75"
+
+# name | world | obs | algo | steps | extra zenav up arguments
+POLICIES=(
+  "laser-env2|env2|laser|sac|$ENV2_STEPS|$RANDOM_LAYOUTS"
+  "camera-env2|env2|camera|sac|$ENV2_STEPS|$RANDOM_LAYOUTS"
+  "laser-env2-ddpg|env2|laser|ddpg|$ENV2_STEPS|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
+  "laser-env1|env1|laser|sac|$ENV1_STEPS|"
+  "camera-env1|env1|camera|sac|$ENV1_STEPS|"
+)
+
+for spec in "${POLICIES[@]}"; do
+  IFS='|' read -r name world obs algo steps extra <<<"$spec"
+  run="$OUT/$name"
+  rm -rf "$run"
+  cmd="zenav up --world $world --obs $obs --algo $algo --steps $steps $extra"
+  echo "== $name: $cmd"
+  # shellcheck disable=SC2086  # $extra holds several arguments
+  $ZENAV up --world "$world" --obs "$obs" --algo "$algo" --steps "$steps" $extra \
+    --set "run.name=$name" --run-dir "$run" --quiet
+  echo "$cmd" > "$run/command.txt"
+  $ZENAV plot "$run" --out "$run/curve.png"
+  for scenario in eval1 eval2; do
+    $ZENAV eval --policy "$run/policy.npz" --obs "$obs" --world "$scenario" --runs "$RUNS" \
+      --json "$run/eval-$scenario.json" --plot "$run/eval-$scenario.png"
+  done
+  if [[ "${SHIP:-0}" == 1 ]]; then
+    $PY bench/ship_policy.py "$run" "$name"
+  fi
+done
+
+echo "== depth accuracy"
+$ZENAV depth-eval --frames "$FRAMES" --json "$OUT/depth-eval.json" --plot "$OUT/depth-eval.png" \
+  --no-progress
+
+if (( BENCH )); then
+  for b in learner_speed env_speed transport depth_service; do
+    echo "== bench/$b.py"
+    $PY "bench/$b.py" | tail -1 > "$OUT/bench-$b.json"
+  done
+fi
+
+$PY bench/results_table.py "$OUT" | tee "$OUT/tables.md"

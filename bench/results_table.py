@@ -1,0 +1,156 @@
+"""RESULTS.md's tables from a results folder written by ``bench/reproduce.sh``.
+
+    python bench/results_table.py results/          # markdown on stdout
+    python bench/results_table.py results/ --json   # the same figures as one JSON object
+
+Reads ``<folder>/<policy>/{summary.json,eval-eval1.json,eval-eval2.json,command.txt}``
+for each trained policy, ``<folder>/depth-eval.json`` and ``<folder>/bench-*.json``
+(each the output of a benchmark; its last JSON object is used). Missing pieces are
+shown as "-", so a partial run still gives a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+# Tran & Ly, Tables I and II (5 runs each; the Env-1 rows give destinations only).
+# Baseline = laser input, proposal = camera input (monodepth2 pseudo-laser).
+PAPER = {
+    "eval1": [("paper: baseline (laser) + Env-1", 2, None, None, None),
+              ("paper: proposal (camera) + Env-1", 1, None, None, None),
+              ("paper: baseline (laser) + Env-2", 6, 7621.67, 132, 17.50),
+              ("paper: proposal (camera) + Env-2", 6, 7538.65, 106, 17.08)],
+    "eval2": [("paper: baseline (laser) + Env-1", 1, None, None, None),
+              ("paper: proposal (camera) + Env-1", 1, None, None, None),
+              ("paper: baseline (laser) + Env-2", 6, 10548.76, 194, 24.05),
+              ("paper: proposal (camera) + Env-2", 6, 10591.78, 157, 25.99)],
+}
+PAPER_MIN_PER_10K = 45.0
+POLICIES = [("laser-env1", "laser SAC + Env-1"), ("camera-env1", "camera SAC + Env-1"),
+            ("laser-env2", "laser SAC + Env-2*"), ("camera-env2", "camera SAC + Env-2*"),
+            ("laser-env2-ddpg", "laser DDPG + Env-2*")]
+
+
+def _load(path: Path) -> dict[str, Any] | None:
+    """A JSON file, or the last JSON object in a benchmark's output; None if absent."""
+    if not path.exists():
+        return None
+    text = path.read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        start = text.rfind("\n{")
+        return json.loads(text[start + 1:]) if start >= 0 else None
+
+
+def _fmt(v: Any, digits: int = 1) -> str:
+    if v is None:
+        return "-"
+    return f"{v:,.{digits}f}" if isinstance(v, float) else str(v)
+
+
+def collect(folder: Path) -> dict[str, Any]:
+    out: dict[str, Any] = {"policies": {}}
+    for name, _ in POLICIES:
+        run = folder / name
+        entry = {"summary": _load(run / "summary.json"),
+                 "eval1": _load(run / "eval-eval1.json"), "eval2": _load(run / "eval-eval2.json"),
+                 "command": (run / "command.txt").read_text().strip()
+                 if (run / "command.txt").exists() else None}
+        if any(v is not None for v in entry.values()):
+            out["policies"][name] = entry
+    out["depth"] = _load(folder / "depth-eval.json")
+    out["bench"] = {p.stem.removeprefix("bench-"): _load(p) for p in sorted(folder.glob("bench-*.json"))}
+    return out
+
+
+def scenario_table(data: dict[str, Any], scenario: str) -> str:
+    rows = ["| method | finished destinations (mean over runs) | runs with all 6 | final return "
+            "| traveling time (s) | traveling distance (m) |", "|---|---|---|---|---|---|"]
+    for label, fin, ret, t, d in PAPER[scenario]:
+        rows.append(f"| {label} | {fin} | - | {_fmt(ret, 2)} | {_fmt(t, 0)} | {_fmt(d, 2)} |")
+    for name, label in POLICIES:
+        ev = data["policies"].get(name, {}).get(scenario)
+        if ev is None:
+            continue
+        rows.append(f"| zenav `{name}`: {label} | {ev['finished_destinations_mean']:.1f} "
+                    f"| {ev['all_finished_runs']} / {ev['n_runs']} | {ev['final_return_mean']:,.2f} "
+                    f"| {ev['travel_time_s_mean']:.1f} | {ev['travel_distance_m_mean']:.2f} |")
+    return "\n".join(rows)
+
+
+def camera_vs_laser(data: dict[str, Any]) -> str:
+    rows = ["| scenario | camera / laser time | camera / laser distance |", "|---|---|---|"]
+    pols = data["policies"]
+    for scenario in ("eval1", "eval2"):
+        cam = pols.get("camera-env2", {}).get(scenario)
+        las = pols.get("laser-env2", {}).get(scenario)
+        if cam and las and las["travel_time_s_mean"] > 0 and las["travel_distance_m_mean"] > 0:
+            rows.append(f"| {scenario} | {cam['travel_time_s_mean'] / las['travel_time_s_mean']:.2f} "
+                        f"| {cam['travel_distance_m_mean'] / las['travel_distance_m_mean']:.2f} |")
+    return "\n".join(rows)
+
+
+def training_table(data: dict[str, Any]) -> str:
+    rows = ["| policy | command | env steps | updates | wall clock (s) | min per 10k steps "
+            "| paper min per 10k | transitions lost |", "|---|---|---|---|---|---|---|---|"]
+    for name, _ in POLICIES:
+        s = (data["policies"].get(name) or {}).get("summary")
+        if not s:
+            continue
+        per10k = s["wall_s"] / 60 / max(s["env_steps"], 1) * 10_000
+        cmd = data["policies"][name]["command"] or "-"
+        rows.append(f"| `{name}` | `{cmd}` | {s['env_steps']:,} | {s['updates']:,} "
+                    f"| {s['wall_s']:,.0f} | {per10k:.1f} | {PAPER_MIN_PER_10K:.0f} "
+                    f"| {s['transitions_lost']} |")
+    return "\n".join(rows)
+
+
+def depth_table(data: dict[str, Any]) -> str:
+    d = data.get("depth")
+    if not d:
+        return "(no depth-eval.json)"
+    keys = ("mae_m", "abs_rel", "frac_within_10pct", "n_frames")
+    return ("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys) + "\n| "
+            + " | ".join(_fmt(d.get(k), 3) for k in keys) + " |")
+
+
+def bench_table(data: dict[str, Any]) -> str:
+    rows = ["| benchmark | figure | value |", "|---|---|---|"]
+    for bench, result in data["bench"].items():
+        for k, v in (result or {}).items():
+            if k.startswith("ratio_") or k.endswith("_per_s"):
+                rows.append(f"| {bench} | {k} | {_fmt(v, 2) if isinstance(v, float) else v} |")
+    return "\n".join(rows)
+
+
+def markdown(data: dict[str, Any]) -> str:
+    return "\n\n".join([
+        "### Scenario 1 (eval1)", scenario_table(data, "eval1"),
+        "### Scenario 2 (eval2)", scenario_table(data, "eval2"),
+        "\\* Env-2 with obstacle randomisation: `env.random_layouts=0.75`.",
+        "### Camera against laser (Env-2 policies)", camera_vs_laser(data),
+        "### Training", training_table(data),
+        "### Depth network on the evaluation worlds", depth_table(data),
+        "### Benchmarks", bench_table(data)]) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folder", type=Path, help="results folder of bench/reproduce.sh")
+    ap.add_argument("--json", action="store_true", help="print JSON instead of markdown")
+    args = ap.parse_args(argv)
+    if not args.folder.is_dir():
+        print(f"results_table: {args.folder} is not a folder", file=sys.stderr)
+        return 2
+    data = collect(args.folder)
+    print(json.dumps(data, indent=2) if args.json else markdown(data))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
