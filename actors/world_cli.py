@@ -1,5 +1,8 @@
 """``zenav world show WORLD --out FILE.png [--camera] [--gui]``: look at a world.
 
+``WORLD`` ``rooms`` draws random office-like training layouts (``env.random_layouts``,
+``actors/layouts.py``): ``--seed S`` picks them, ``--grid N`` draws N x N of them.
+
 Draws the top-down map (walls, obstacles, start pose, numbered destinations or the goal
 region) and, with ``--camera``, the robot's camera frame at the start beside its
 ground-truth depth, like Fig. 2 of the paper (which shows the predicted disparity).
@@ -23,7 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     sub = parser.add_subparsers(dest="action", required=True)
     show = sub.add_parser("show", help="draw a world to a PNG file")
-    show.add_argument("world", help="built-in world (env1, env2, eval1, eval2) or scenario file")
+    show.add_argument("world", help="built-in world (env1, env2, eval1, eval2), scenario file, "
+                      "or 'rooms' (random training layouts)")
+    show.add_argument("--seed", type=int, default=0, help="rooms: seed of the layouts")
+    show.add_argument("--grid", type=int, default=1, metavar="N",
+                      help="rooms: draw N x N layouts")
     show.add_argument("--out", required=True, metavar="FILE.png", help="image to write")
     show.add_argument("--camera", action="store_true",
                       help="add the start pose's camera frame and its ground-truth depth")
@@ -86,8 +93,12 @@ def draw_map(ax, scn, beams: Beams | None = None) -> None:
     ax.legend(loc="upper right", fontsize=7, framealpha=0.85)
 
 
+ROOMS = "rooms"
+
+
 def show(world: str, out: str, camera: bool = False, gui: bool = False,
-         config: str | None = None, overrides: list[str] | None = None) -> None:
+         config: str | None = None, overrides: list[str] | None = None, seed: int = 0,
+         grid: int = 1) -> None:
     """Write the picture of ``world`` to ``out`` (PNG)."""
     import matplotlib
 
@@ -98,6 +109,9 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
     from actors.sim import NavWorld
 
     cfg = load_config(config, overrides or []).env
+    if world == ROOMS:
+        _show_rooms(out, seed, grid, camera, gui)
+        return
     scn = load_scenario(world)
     view = None
     if camera or gui:
@@ -113,6 +127,26 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
         fig = _camera_figure(scn, cfg, *view)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def _show_rooms(out: str, seed: int, grid: int, camera: bool, gui: bool) -> None:
+    import matplotlib.pyplot as plt
+
+    from actors.layouts import room_layout
+    from actors.scenario import ScenarioError
+
+    if camera or gui:
+        raise ScenarioError("rooms: --camera / --gui need a fixed world; save a layout or "
+                            "look at one built-in world instead")
+    if not 1 <= grid <= 6:
+        raise ScenarioError(f"rooms: --grid must be 1..6, got {grid}")
+    rng = np.random.default_rng(seed)
+    fig, axes = plt.subplots(grid, grid, figsize=(5 * grid, 5 * grid), squeeze=False)
+    for ax in axes.ravel():
+        draw_map(ax, room_layout(rng))
+    fig.tight_layout()
+    fig.savefig(out, dpi=100 if grid > 1 else 120)
     plt.close(fig)
 
 
@@ -158,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         show(args.world, args.out, camera=args.camera, gui=args.gui, config=args.config,
-             overrides=args.overrides)
+             overrides=args.overrides, seed=args.seed, grid=args.grid)
     except (ScenarioError, GuiUnavailableError) as exc:
         print(f"zenav world: {exc}", file=sys.stderr)
         return 2

@@ -69,8 +69,8 @@ def collect(folder: Path) -> dict[str, Any]:
 
 
 def scenario_table(data: dict[str, Any], scenario: str) -> str:
-    rows = ["| method | finished destinations (mean over runs) | runs with all 6 | final return "
-            "| traveling time (s) | traveling distance (m) |", "|---|---|---|---|---|---|"]
+    rows = [("| method | finished destinations (mean over runs) | runs with all 6 | final return "
+            "| traveling time (s) | traveling distance (m) |"), "|---|---|---|---|---|---|"]
     for label, fin, ret, t, d in PAPER[scenario]:
         rows.append(f"| {label} | {fin} | - | {_fmt(ret, 2)} | {_fmt(t, 0)} | {_fmt(d, 2)} |")
     for name, label in POLICIES:
@@ -96,8 +96,8 @@ def camera_vs_laser(data: dict[str, Any]) -> str:
 
 
 def training_table(data: dict[str, Any]) -> str:
-    rows = ["| policy | command | env steps | updates | wall clock (s) | min per 10k steps "
-            "| paper min per 10k | transitions lost |", "|---|---|---|---|---|---|---|---|"]
+    rows = [("| policy | command | env steps | updates | wall clock (s) | min per 10k steps "
+            "| paper min per 10k | transitions lost |"), "|---|---|---|---|---|---|---|---|"]
     for name, _ in POLICIES:
         s = (data["policies"].get(name) or {}).get("summary")
         if not s:

@@ -52,3 +52,15 @@ def test_world_show_gui_without_a_display_is_a_clear_error(tmp_path, monkeypatch
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     assert main(["world", "show", "env1", "--out", str(tmp_path / "x.png"), "--gui"]) == 2
     assert "display" in capsys.readouterr().err
+
+
+def test_world_show_rooms_draws_random_training_layouts(tmp_path, capsys):
+    a, b, c = (tmp_path / f"{n}.png" for n in "abc")
+    assert main(["world", "show", "rooms", "--grid", "2", "--seed", "3", "--out", str(a)]) == 0
+    assert main(["world", "show", "rooms", "--grid", "2", "--seed", "3", "--out", str(b)]) == 0
+    assert main(["world", "show", "rooms", "--grid", "2", "--seed", "4", "--out", str(c)]) == 0
+    img_a, img_b, img_c = read_png(a), read_png(b), read_png(c)
+    assert img_a.shape[0] > 600  # 2 x 2 maps
+    assert np.array_equal(img_a, img_b) and not np.array_equal(img_a, img_c)  # seeded
+    assert main(["world", "show", "rooms", "--grid", "9", "--out", str(a)]) == 2
+    assert "--grid must be 1..6" in capsys.readouterr().err
