@@ -63,6 +63,11 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     for row in x:
         np.testing.assert_allclose(policy.act(row, deterministic=True),
                                    expected.act(row, deterministic=True), atol=1e-6)
+    expected.save(tmp_path / "policy.npz")  # a finished run folder: its exported policy
+    _, found, obs = _load_policy(str(tmp_path))
+    assert found == tmp_path / "policy.npz" and obs is None
+    with pytest.raises(SystemExit, match="no shipped policy"):
+        _load_policy(str(tmp_path / "missing.npz"))
     (tmp_path / "torn.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(SystemExit, match="not a readable checkpoint"):
         _load_policy(str(tmp_path / "torn.pt"))

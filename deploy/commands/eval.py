@@ -66,7 +66,7 @@ def _load_policy(spec: str):
     name, a checkpoint (``.pt``) or a run folder (its ``policy.npz``, else its newest
     checkpoint)."""
     from actors.evaluate import resolve_policy
-    from protocol.policy import ExportedPolicy
+    from protocol.policy import ExportedPolicy, PolicyError
 
     path = Path(spec)
     if path.is_dir():
@@ -86,8 +86,11 @@ def _load_policy(spec: str):
         except CheckpointError as exc:
             raise SystemExit(f"zenav eval: {exc}") from None
         return policy, path, trained.env.obs
-    path = resolve_policy(spec)
-    return ExportedPolicy.load(path), path, _trained_obs(path)
+    try:
+        path = resolve_policy(path)
+        return ExportedPolicy.load(path), path, _trained_obs(path)
+    except PolicyError as exc:
+        raise SystemExit(f"zenav eval: {exc}") from None
 
 
 def _trained_obs(policy_path: Path) -> str | None:
