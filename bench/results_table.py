@@ -30,9 +30,8 @@ PAPER = {
               ("paper: proposal (camera) + Env-2", 6, 10591.78, 157, 25.99)],
 }
 PAPER_MIN_PER_10K = 45.0
-POLICIES = [("laser-env1", "laser SAC + Env-1"), ("camera-env1", "camera SAC + Env-1"),
-            ("laser-env2", "laser SAC + Env-2*"), ("camera-env2", "camera SAC + Env-2*"),
-            ("laser-env2-ddpg", "laser DDPG + Env-2*")]
+# Shipped policies first, in the paper's order; other run folders follow by name.
+ORDER = ["laser-env1", "camera-env1", "laser-env2", "camera-env2", "laser-env2-ddpg"]
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -53,16 +52,31 @@ def _fmt(v: Any, digits: int = 1) -> str:
     return f"{v:,.{digits}f}" if isinstance(v, float) else str(v)
 
 
+def _label(run: Path, summary: dict[str, Any] | None) -> str:
+    """'camera SAC + Env-2 + random layouts 0.75', from the run's summary and config."""
+    if not summary:
+        return run.name
+    import tomllib
+    share = 0.0
+    if (run / "config.toml").exists():
+        share = tomllib.loads((run / "config.toml").read_text()).get("env", {}).get(
+            "random_layouts", 0.0)
+    world = summary["world"].replace("env", "Env-")
+    extra = f" + random layouts {share:g}" if share else ""
+    return f"{summary['obs']} {summary['algo'].upper()} + {world}{extra}"
+
+
 def collect(folder: Path) -> dict[str, Any]:
     out: dict[str, Any] = {"policies": {}}
-    for name, _ in POLICIES:
-        run = folder / name
-        entry = {"summary": _load(run / "summary.json"),
-                 "eval1": _load(run / "eval-eval1.json"), "eval2": _load(run / "eval-eval2.json"),
-                 "command": (run / "command.txt").read_text().strip()
-                 if (run / "command.txt").exists() else None}
-        if any(v is not None for v in entry.values()):
-            out["policies"][name] = entry
+    runs = [p for p in folder.iterdir() if p.is_dir() and (p / "summary.json").exists()]
+    runs.sort(key=lambda p: (ORDER.index(p.name) if p.name in ORDER else len(ORDER), p.name))
+    for run in runs:
+        summary = _load(run / "summary.json")
+        out["policies"][run.name] = {
+            "label": _label(run, summary), "summary": summary,
+            "eval1": _load(run / "eval-eval1.json"), "eval2": _load(run / "eval-eval2.json"),
+            "command": (run / "command.txt").read_text().strip()
+            if (run / "command.txt").exists() else None}
     out["depth"] = _load(folder / "depth-eval.json")
     out["bench"] = {p.stem.removeprefix("bench-"): _load(p) for p in sorted(folder.glob("bench-*.json"))}
     return out
@@ -73,11 +87,11 @@ def scenario_table(data: dict[str, Any], scenario: str) -> str:
             "| traveling time (s) | traveling distance (m) |"), "|---|---|---|---|---|---|"]
     for label, fin, ret, t, d in PAPER[scenario]:
         rows.append(f"| {label} | {fin} | - | {_fmt(ret, 2)} | {_fmt(t, 0)} | {_fmt(d, 2)} |")
-    for name, label in POLICIES:
-        ev = data["policies"].get(name, {}).get(scenario)
+    for name, entry in data["policies"].items():
+        ev = entry.get(scenario)
         if ev is None:
             continue
-        rows.append(f"| zenav `{name}`: {label} | {ev['finished_destinations_mean']:.1f} "
+        rows.append(f"| zenav `{name}`: {entry['label']} | {ev['finished_destinations_mean']:.1f} "
                     f"| {ev['all_finished_runs']} / {ev['n_runs']} | {ev['final_return_mean']:,.2f} "
                     f"| {ev['travel_time_s_mean']:.1f} | {ev['travel_distance_m_mean']:.2f} |")
     return "\n".join(rows)
@@ -98,12 +112,12 @@ def camera_vs_laser(data: dict[str, Any]) -> str:
 def training_table(data: dict[str, Any]) -> str:
     rows = [("| policy | command | env steps | updates | wall clock (s) | min per 10k steps "
             "| paper min per 10k | transitions lost |"), "|---|---|---|---|---|---|---|---|"]
-    for name, _ in POLICIES:
-        s = (data["policies"].get(name) or {}).get("summary")
+    for name, entry in data["policies"].items():
+        s = entry.get("summary")
         if not s:
             continue
         per10k = s["wall_s"] / 60 / max(s["env_steps"], 1) * 10_000
-        cmd = data["policies"][name]["command"] or "-"
+        cmd = entry["command"] or "-"
         rows.append(f"| `{name}` | `{cmd}` | {s['env_steps']:,} | {s['updates']:,} "
                     f"| {s['wall_s']:,.0f} | {per10k:.1f} | {PAPER_MIN_PER_10K:.0f} "
                     f"| {s['transitions_lost']} |")
@@ -132,7 +146,6 @@ def markdown(data: dict[str, Any]) -> str:
     return "\n\n".join([
         "### Scenario 1 (eval1)", scenario_table(data, "eval1"),
         "### Scenario 2 (eval2)", scenario_table(data, "eval2"),
-        "\\* Env-2 with obstacle randomisation: `env.random_layouts=0.75`.",
         "### Camera against laser (Env-2 policies)", camera_vs_laser(data),
         "### Training", training_table(data),
         "### Depth network on the evaluation worlds", depth_table(data),
