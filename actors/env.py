@@ -57,8 +57,7 @@ from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.sensors import DepthBackend, OracleDepth
 from actors.sim import NavWorld
 from protocol.camera import beam_angles
-from protocol.config import ConfigError, RunConfig
-from protocol.config import apply_table
+from protocol.config import ConfigError, RunConfig, apply_table
 
 EVENTS = ("none", "arrived", "collision", "timeout")
 # Goal distance that maps to observation 1.0; farther goals saturate. A fixed scale (not
@@ -81,7 +80,8 @@ class NavEnv(gym.Env):
     """Mapless navigation of a TurtleBot3-Burger-like robot in a PyBullet world.
 
     Args:
-        world: built-in world (``env1``, ``env2``, ``eval1``, ``eval2``) or scenario path.
+        world: built-in world (``env1``, ``env2``, ``eval1``, ``eval2``), scenario path,
+            or a :class:`~actors.scenario.Scenario` (e.g. a generated layout).
         obs: ``"laser"`` or ``"camera"`` (overrides ``config.env.obs``).
         config: the run configuration; its ``[env]`` section is used (defaults if None).
         depth_backend: the camera-mode range source; when None, ``env.depth_backend``
@@ -97,18 +97,19 @@ class NavEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, world: str = "env2", obs: str = "laser", config: RunConfig | None = None,
+    def __init__(self, world: str | Scenario = "env2", obs: str = "laser", config: RunConfig | None = None,
                  depth_backend: DepthBackend | str | None = None, render_mode: str | None = None,
                  gui: bool = False, **env_overrides: Any):
         if isinstance(depth_backend, str):
             env_overrides["depth_backend"], depth_backend = depth_backend, None
-        self.config = env_config(config, {**env_overrides, "world": str(world), "obs": obs})
+        name = world.name if isinstance(world, Scenario) else str(world)
+        self.config = env_config(config, {**env_overrides, "world": name, "obs": obs})
         cfg = self.cfg = self.config.env
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode {render_mode!r} is not one of "
                              f"{self.metadata['render_modes']}")
         self.render_mode = render_mode
-        self.scenario: Scenario = load_scenario(world)
+        self.scenario: Scenario = world if isinstance(world, Scenario) else load_scenario(world)
         self.depth_backend = self._make_backend(depth_backend)
         self.world = NavWorld(self.scenario, cfg, gui=gui)
         # The configured world, and the random layout of the current episode (if any).

@@ -7,6 +7,11 @@ final return (sum of rewards), travelling time (simulated seconds), travelling d
 destination k``), plus the path for the plot. Runs differ by seed: the seed drives the
 laser noise (``env.laser_noise_std_m``, 1 cm unless set) and the start jitter
 (``env.start_jitter_m``, 5 cm unless set).
+
+``world = "rooms"`` is validation: run i drives a route of 6 destinations in a new random
+office-like layout (:func:`actors.layouts.room_route`, seeded by VALIDATION_SEED and
+seed + i), drawn from the training distribution but never trained on. Use it to compare
+checkpoints without touching the evaluation offices.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ SHIPPED = Path(__file__).parent / "policies"
 
 EVAL_NOISE_STD_M = 0.01  # laser noise of the evaluation runs (1 cm, LDS-01 class)
 EVAL_START_JITTER_M = 0.05  # start position jitter between runs
+VALIDATION_WORLD = "rooms"
+VALIDATION_SEED = 20261213  # keeps validation layouts apart from the actors' training draws
 
 
 def shipped_policies() -> list[str]:
@@ -93,6 +100,8 @@ def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
 
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
+    if world == VALIDATION_WORLD:
+        return _validate(policy, runs, cfg, depth_backend, seed, progress)
     env = NavEnv(world=world, obs=cfg.env.obs, config=cfg, depth_backend=depth_backend)
     try:
         if not env.scenario.is_evaluation:
@@ -105,13 +114,43 @@ def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
         for i in range(runs):
             results.append(run_once(env, policy, seed + i))
             if progress:
-                r = results[-1]
-                print(f"run {i + 1}/{runs}: {r.finished_destinations}/{r.destinations} "
-                      f"destinations, return {r.final_return:.1f}, {r.travel_time_s:.1f} s, "
-                      f"{r.travel_distance_m:.2f} m, {r.outcome}", flush=True)
+                _print_run(results[-1], i, runs)
     finally:
         env.close()
     return report(results, world, policy, cfg), results
+
+
+def _print_run(r: RunResult, i: int, runs: int) -> None:
+    print(f"run {i + 1}/{runs}: {r.finished_destinations}/{r.destinations} "
+          f"destinations, return {r.final_return:.1f}, {r.travel_time_s:.1f} s, "
+          f"{r.travel_distance_m:.2f} m, {r.outcome}", flush=True)
+
+
+def validation_route(seed: int):
+    """The validation scenario of run seed ``seed`` (``world = "rooms"``)."""
+    from actors.layouts import room_route
+
+    return room_route(np.random.default_rng([VALIDATION_SEED, seed]))
+
+
+def _validate(policy: ExportedPolicy, runs: int, cfg: RunConfig, depth_backend: Any,
+              seed: int, progress: bool) -> tuple[dict[str, Any], list[RunResult]]:
+    from actors.env import NavEnv
+
+    results = []
+    for i in range(runs):
+        env = NavEnv(world=validation_route(seed + i), obs=cfg.env.obs, config=cfg,
+                     depth_backend=depth_backend)
+        try:
+            if policy.obs_dim != env.observation_space.shape[0]:
+                raise PolicyError(f"policy expects {policy.obs_dim} observations, the env "
+                                  f"gives {env.observation_space.shape[0]}")
+            results.append(run_once(env, policy, seed + i))
+        finally:
+            env.close()
+        if progress:
+            _print_run(results[-1], i, runs)
+    return report(results, VALIDATION_WORLD, policy, cfg), results
 
 
 def report(results: list[RunResult], world: str, policy: ExportedPolicy,
@@ -144,18 +183,29 @@ def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str 
     from actors.scenario import load_scenario
     from actors.world_cli import draw_map
 
-    scn = load_scenario(world)
-    fig, ax = plt.subplots(figsize=(7, 6))
-    draw_map(ax, scn)
     colours = plt.cm.tab10(np.arange(len(results)) % 10)
-    for r, c in zip(results, colours):
-        xy = np.asarray(r.path)
-        ax.plot(xy[:, 0], xy[:, 1], color=c, lw=1.4,
-                label=f"run {r.seed}: {r.finished_destinations}/{r.destinations}, {r.outcome}")
-        if r.outcome.startswith("collision"):
-            ax.plot(*xy[-1], marker="X", color="red", ms=12, mec="black")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), fontsize=8, ncol=1)
-    ax.set_title(title or f"{world}: {len(results)} runs")
+    if world == VALIDATION_WORLD:  # one layout per run: a grid of maps
+        cols = min(len(results), 4)
+        rows = -(-len(results) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 4.5 * rows), squeeze=False)
+        for ax in axes.ravel()[len(results):]:
+            ax.set_visible(False)
+        panels = [(ax, validation_route(r.seed), [r], [c])
+                  for ax, r, c in zip(axes.ravel(), results, colours)]
+        fig.suptitle(title or f"{world}: {len(results)} validation routes")
+    else:
+        fig, ax = plt.subplots(figsize=(7, 6))
+        panels = [(ax, load_scenario(world), results, colours)]
+        ax.set_title(title or f"{world}: {len(results)} runs")
+    for ax, scn, rs, cs in panels:
+        draw_map(ax, scn)
+        for r, c in zip(rs, cs):
+            xy = np.asarray(r.path)
+            ax.plot(xy[:, 0], xy[:, 1], color=c, lw=1.4,
+                    label=f"run {r.seed}: {r.finished_destinations}/{r.destinations}, {r.outcome}")
+            if r.outcome.startswith("collision"):
+                ax.plot(*xy[-1], marker="X", color="red", ms=12, mec="black")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), fontsize=8, ncol=1)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
@@ -171,5 +221,13 @@ def eval_config(cfg: RunConfig) -> RunConfig:
     return cfg
 
 
-__all__ = ["RunResult", "evaluate", "run_once", "report", "plot_runs", "resolve_policy",
-           "shipped_policies", "eval_config"]
+__all__ = [
+    "RunResult",
+    "eval_config",
+    "evaluate",
+    "plot_runs",
+    "report",
+    "resolve_policy",
+    "run_once",
+    "shipped_policies",
+]

@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 
 from actors.scenario import (
+    DESTINATION_CLEARANCE_M,
+    PATH_CLEARANCE_M,
     START_CLEARANCE_M,
     Scenario,
     cell_of,
@@ -129,7 +131,41 @@ def _partition(rng: np.random.Generator, fixed: float, lo: float, hi: float,
 
 
 def room_layout(rng: np.random.Generator, name: str = "rooms") -> Scenario:
-    """A random office-like layout for navigation training.
+    """A random office-like layout for navigation training (see :func:`_room_data`)."""
+    return parse_scenario(_room_data(rng, name), f"<{name}>", default_name=name)
+
+
+def room_route(rng: np.random.Generator, destinations: int = 6,
+               name: str = "rooms-route") -> Scenario:
+    """A random office-like layout with a route of ``destinations`` points to drive in
+    order, like the evaluation offices: a validation world drawn from the training
+    distribution (new layouts, never the evaluation offices). Each destination lies
+    where the robot can drive, DESTINATION_CLEARANCE_M clear, at least 1.5 m from the
+    previous point; the time limit is 60 s per destination."""
+    for _ in range(100):
+        data = _room_data(rng, name)
+        layout = parse_scenario(data, f"<{name}>", default_name=name)
+        reach = Reachable(layout, (layout.start.x, layout.start.y), PATH_CLEARANCE_M)
+        cells = np.argwhere(reach.mask)
+        pts = np.column_stack([reach.xs[cells[:, 1]], reach.ys[cells[:, 0]]])
+        pts = pts[layout.clearance(pts) >= DESTINATION_CLEARANCE_M]
+        route, here = [], (layout.start.x, layout.start.y)
+        for _ in range(destinations):
+            far = pts[np.hypot(pts[:, 0] - here[0], pts[:, 1] - here[1]) >= 1.5]
+            if not len(far):
+                break
+            here = tuple(float(v) for v in far[rng.integers(len(far))])
+            route.append(list(here))
+        if len(route) == destinations:
+            del data["goal_region"]
+            data["route"] = {"destinations": route, "time_limit_s": 60.0 * destinations}
+            data["description"] = "random office-like validation route"
+            return parse_scenario(data, f"<{name}>", default_name=name)
+    raise RuntimeError(f"no layout with a route of {destinations} destinations in 100 tries")
+
+
+def _room_data(rng: np.random.Generator, name: str) -> dict[str, Any]:
+    """Scenario data of a random office-like layout.
 
     Arena 5-9 m per side. With probability 0.8 a partition crosses it (vertical or
     horizontal, 1-2 doors of 0.75-1.1 m), and with probability 0.5 a second one splits
@@ -195,7 +231,7 @@ def room_layout(rng: np.random.Generator, name: str = "rooms") -> Scenario:
                         "min_distance_m": 1.0},
         "walls": walls, "boxes": boxes, "cylinders": cylinders,
     }
-    return parse_scenario(data, f"<{name}>", default_name=name)
+    return data
 
 
 def _segment_distance(p: tuple[float, float], a: list[float], b: list[float]) -> float:
@@ -207,12 +243,13 @@ def _segment_distance(p: tuple[float, float], a: list[float], b: list[float]) ->
 
 class Reachable:
     """Points the robot can drive to from ``origin`` in ``scn``: grid cells (0.1 m) with
-    ROBOT_CLEARANCE_M clearance, 4-connected to the origin's cell."""
+    ``clearance`` (m, default ROBOT_CLEARANCE_M), 4-connected to the origin's cell."""
 
     RES_M = 0.1
 
-    def __init__(self, scn: Scenario, origin: tuple[float, float]):
-        free, self.xs, self.ys = free_grid(scn, ROBOT_CLEARANCE_M, res=self.RES_M)
+    def __init__(self, scn: Scenario, origin: tuple[float, float],
+                 clearance: float = ROBOT_CLEARANCE_M):
+        free, self.xs, self.ys = free_grid(scn, clearance, res=self.RES_M)
         self.mask = reachable(free, cell_of(self.xs, self.ys, origin))
 
     def __call__(self, points: np.ndarray) -> np.ndarray:

@@ -71,3 +71,19 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     (tmp_path / "torn.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(SystemExit, match="not a readable checkpoint"):
         _load_policy(str(tmp_path / "torn.pt"))
+
+
+@pytest.mark.skipif("laser-env2" not in shipped_policies(), reason="no shipped laser-env2")
+def test_eval_on_validation_routes(tmp_path):
+    """``--world rooms``: new random layouts per run, reported like the offices."""
+    out, plot = tmp_path / "val.json", tmp_path / "val.png"
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "eval", "--policy", "laser-env2", "--world",
+         "rooms", "--runs", "2", "--json", str(out), "--plot", str(plot)],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["world"] == "rooms" and report["n_runs"] == 2
+    assert [r["seed"] for r in report["runs"]] == [0, 1]
+    assert all(0.0 < r["travel_time_s"] <= 360.0 for r in report["runs"])
+    assert plot.read_bytes()[:4] == b"\x89PNG"

@@ -76,3 +76,19 @@ def test_random_layouts_off_and_in_evaluation_worlds():
         assert env.scenario.name == "eval1"
     finally:
         env.close()
+
+
+def test_validation_routes_are_seeded_reachable_and_new():
+    from actors.evaluate import validation_route
+    from actors.scenario import DESTINATION_CLEARANCE_M
+
+    a, b, c = validation_route(0), validation_route(0), validation_route(1)
+    assert a == b and a != c
+    for scn in (a, c):
+        assert scn.is_evaluation and len(scn.route.destinations) == 6
+        assert scn.route.time_limit_s == 360.0
+        dests = np.array(scn.route.destinations)
+        assert (scn.clearance(dests) >= DESTINATION_CLEARANCE_M).all()
+        legs = np.linalg.norm(np.diff(np.vstack([[scn.start.x, scn.start.y], dests]), axis=0), axis=1)
+        assert (legs >= 1.5 - 1e-9).all()
+        # parse_scenario itself checks that every destination is reachable from the start
