@@ -19,13 +19,23 @@ import logging
 from collections import Counter
 from dataclasses import asdict, dataclass
 
+import numpy as np
+
 from learner.replay import ReplayBuffer, ReplayError
 from protocol.keys import Keys
-from protocol.messages import NO_POLICY, ProtocolError, decode_transitions
+from protocol.messages import (
+    NO_POLICY,
+    RECORDER_COLUMNS,
+    ProtocolError,
+    decode_transitions,
+)
 
 log = logging.getLogger("zenav.learner")
 
-RECORDER_ONLY = ("pose", "ranges_m")  # batch columns for the recorder, unread here
+RECORDER_ONLY = RECORDER_COLUMNS  # batch columns for the recorder, unread here
+
+LAG_FOLD_BATCHES = 256
+"""Batches whose policy versions wait to be folded into the policy-lag sums at once."""
 
 MAX_ACTOR_ACCOUNTS = 512
 """Distinct actor ids one learner accounts for (6 metrics each: 512 x 6 + totals fits
@@ -62,6 +72,7 @@ class Ingest:
         self.rejected = 0
         self._lag_sum = 0.0
         self._lag_rows = 0
+        self._lag_pending: list[tuple[int, np.ndarray]] = []  # (updates, versions) per batch
         self._parsed_keys: dict[str, tuple] = {}  # key expression -> Keys.parse result
 
     def reject(self, actor_id: int | None, reason: str, detail: str) -> None:
@@ -80,61 +91,75 @@ class Ingest:
         parsed = self._parsed_keys.get(key)
         if parsed is None:
             try:
-                parsed = self.keys.parse(key)
+                kind, key_id = self.keys.parse(key)
             except ProtocolError as exc:
                 self.reject(None, "bad_key", str(exc))
                 return 0
+            parsed = (kind, key_id if isinstance(key_id, int) else None)
             if len(self._parsed_keys) < MAX_ACTOR_ACCOUNTS:
                 self._parsed_keys[key] = parsed
         kind, key_id = parsed
-        key_id = key_id if isinstance(key_id, int) else None
         try:
             msg = decode_transitions(payload, omit=RECORDER_ONLY)
         except ProtocolError as exc:
             self.reject(key_id, "malformed", str(exc))
             return 0
-        if kind != "transitions" or msg.actor_id != key_id:
+        actor_id = msg.actor_id
+        if kind != "transitions" or actor_id != key_id:
             self.reject(key_id, "actor_id_mismatch",
-                         f"batch of actor {msg.actor_id} on key {key}")
+                         f"batch of actor {actor_id} on key {key}")
             return 0
-        acct = self.accounts.get(msg.actor_id)
+        acct = self.accounts.get(actor_id)
         if acct is None:
             if len(self.accounts) >= MAX_ACTOR_ACCOUNTS:
                 self.reject(None, "too_many_actors",
-                            f"actor {msg.actor_id}: already {len(self.accounts)} actor ids")
+                            f"actor {actor_id}: already {len(self.accounts)} actor ids")
                 return 0
-            acct = self.accounts[msg.actor_id] = ActorAccount()
-        n = len(msg)
-        if msg.seq < acct.next_seq and msg.seq != 0:
-            self.reject(msg.actor_id, "stale_seq",
-                         f"actor {msg.actor_id} seq {msg.seq} < expected {acct.next_seq}")
+            acct = self.accounts[actor_id] = ActorAccount()
+        seq, versions = msg.seq, msg.policy_version
+        if seq < acct.next_seq and seq != 0:
+            self.reject(actor_id, "stale_seq",
+                         f"actor {actor_id} seq {seq} < expected {acct.next_seq}")
             return 0
         try:
-            self.buffer.add_batch(msg.obs, msg.action, msg.reward, msg.next_obs,
-                                  msg.terminated, msg.actor_id, msg.policy_version,
-                                  checked=True)
+            n = self.buffer.add_batch(msg.obs, msg.action, msg.reward, msg.next_obs,
+                                      msg.terminated, actor_id, versions, checked=True)
         except ReplayError as exc:
-            self.reject(msg.actor_id, "invalid_values", str(exc))
+            self.reject(actor_id, "invalid_values", str(exc))
             return 0
-        if acct.next_seq >= 0 and msg.seq == 0 and acct.next_seq > 0:
+        if acct.next_seq >= 0 and seq == 0 and acct.next_seq > 0:
             acct.restarts += 1  # a new incarnation of this actor id
             acct.sent_before += acct.next_step
             acct.next_step = 0
-            log.info("actor %d restarted its stream", msg.actor_id)
-        elif msg.seq > max(acct.next_seq, 0):
+            log.info("actor %d restarted its stream", actor_id)
+        elif seq > max(acct.next_seq, 0):
             acct.gaps += 1
             acct.lost += max(0, msg.first_step - acct.next_step)
-        acct.next_seq, acct.next_step = msg.seq + 1, msg.first_step + n
+        acct.next_seq, acct.next_step = seq + 1, msg.first_step + n
         acct.received += n
         acct.batches += 1
-        acted = msg.policy_version[msg.policy_version != NO_POLICY]
-        if acted.size:
-            self._lag_sum += float((updates - acted).sum())
-            self._lag_rows += int(acted.size)
+        self._lag_pending.append((updates, versions))
+        if len(self._lag_pending) >= LAG_FOLD_BATCHES:
+            self._fold_policy_lag()
         return n
+
+    def _fold_policy_lag(self) -> None:
+        """Add the pending batches' rows that acted with weights (version != NO_POLICY)
+        to the policy-lag sums: one vectorised pass for many batches, not a few numpy
+        calls per batch on the ingest hot path."""
+        pending, self._lag_pending = self._lag_pending, []
+        if not pending:
+            return
+        versions = np.concatenate([v for _, v in pending])
+        updates = np.repeat(np.array([u for u, _ in pending], np.int64),
+                            [len(v) for _, v in pending])
+        acted = versions != NO_POLICY
+        self._lag_sum += float((updates[acted] - versions[acted]).sum())
+        self._lag_rows += int(np.count_nonzero(acted))
 
     def take_policy_lag(self) -> float:
         """Mean policy lag (updates) of the rows ingested since the last call."""
+        self._fold_policy_lag()
         lag = self._lag_sum / self._lag_rows if self._lag_rows else 0.0
         self._lag_sum, self._lag_rows = 0.0, 0
         return lag

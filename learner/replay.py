@@ -40,6 +40,10 @@ class ReplayBuffer:
                       "reward": slice(o + a, o + a + 1),
                       "next_obs": slice(o + a + 1, 2 * o + a + 1),
                       "terminated": slice(2 * o + a + 1, 2 * o + a + 2)}
+        # The same for the insert hot path: slices of obs, action, next_obs, and the
+        # column indices of reward and terminated (1-D columns need no [:, None] view).
+        self._hot = (self._cols["obs"], self._cols["action"], o + a, self._cols["next_obs"],
+                     2 * o + a + 1)
         self.row_width = 2 * o + a + 2
         self._rows = np.zeros((self.capacity, self.row_width), np.float32)
         self._actor_id = np.zeros(self.capacity, np.int64)
@@ -76,24 +80,26 @@ class ReplayBuffer:
             n = self._validate_decoded(obs, action, reward)
         else:
             n = self._validate(obs, action, reward, next_obs, terminated)
-        ids = self._int_column("actor_id", actor_id, n)
+        ids = (actor_id if actor_id.__class__ is int and 0 <= actor_id < 2**63
+               else self._int_column("actor_id", actor_id, n))
         versions = self._int_column("policy_version", policy_version, n)
         if n == 0:
             return 0
         start = self._pos
         if start + n <= self.capacity:  # the common case: one contiguous block, no wrap
-            rows, c = self._rows[start:start + n], self._cols
-            rows[:, c["obs"]] = obs
-            rows[:, c["action"]] = action
-            rows[:, c["reward"]] = reward[:, None]
-            rows[:, c["next_obs"]] = next_obs
-            rows[:, c["terminated"]] = terminated[:, None]
+            rows, c = self._rows[start:start + n], self._hot
+            rows[:, c[0]] = obs
+            rows[:, c[1]] = action
+            rows[:, c[2]] = reward
+            rows[:, c[3]] = next_obs
+            rows[:, c[4]] = terminated
             self._actor_id[start:start + n] = ids
             self._policy_version[start:start + n] = versions
             self._pos = (start + n) % self.capacity
             self.size = min(self.size + n, self.capacity)
             self.total_added += n
             return n
+        ids, versions = np.broadcast_to(ids, (n,)), np.broadcast_to(versions, (n,))
         skip = max(0, n - self.capacity)  # only the newest `capacity` survive
         fields = {"obs": obs, "action": action, "reward": reward[:, None],
                   "next_obs": next_obs, "terminated": terminated[:, None]}
@@ -121,11 +127,11 @@ class ReplayBuffer:
         n = reward.shape[0] if reward.ndim == 1 else -1  # reward defines N: check it first
         expected = {"reward": (n,), "obs": (n, self.obs_dim), "action": (n, self.act_dim),
                     "next_obs": (n, self.obs_dim), "terminated": (n,)}
-        for name in expected:
+        for name, shape in expected.items():
             value = arrays[name]
             dtype = np.bool_ if name == "terminated" else np.float32
-            if value.dtype != dtype or value.shape != expected[name] or n < 0:
-                dims = ["N" if d == -1 else str(d) for d in expected[name]]
+            if value.dtype != dtype or value.shape != shape or n < 0:
+                dims = ["N" if d == -1 else str(d) for d in shape]
                 shape = f"({dims[0]},)" if len(dims) == 1 else f"({', '.join(dims)})"
                 raise ReplayError(f"{name}: expected {np.dtype(dtype).name} shape {shape} "
                                   f"(N = len(reward)), got {value.dtype} {value.shape}")
@@ -143,17 +149,21 @@ class ReplayBuffer:
         if obs.shape[1] != self.obs_dim or action.shape[1] != self.act_dim:
             raise ReplayError(f"obs / action: expected {self.obs_dim} / {self.act_dim} "
                               f"columns, got {obs.shape[1]} / {action.shape[1]}")
-        if n and max(action.max(), -action.min()) > 1.0 + 1e-6:
+        if n and np.abs(action).max() > 1.0 + 1e-6:
             raise ReplayError(f"action: values must lie in [-1, 1], got max |a| = "
                               f"{float(np.abs(action).max()):.4g}")
         return n
 
     @staticmethod
-    def _int_column(name: str, value: int | np.ndarray, n: int) -> np.ndarray:
+    def _int_column(name: str, value: int | np.ndarray, n: int) -> np.ndarray | int:
+        """An int64 ``(n,)`` column, or a plain int (one value for every row)."""
         if value.__class__ is np.ndarray and value.dtype == np.int64 and value.shape == (n,):
             return value  # the common case (decoded batches): no checks beyond these
         if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-            return np.full(n, int(value), np.int64)
+            value = int(value)
+            if not -2**63 <= value < 2**63:
+                raise ReplayError(f"{name}: {value} does not fit in int64")
+            return value
         if (isinstance(value, np.ndarray) and np.issubdtype(value.dtype, np.integer)
                 and value.shape == (n,)):
             return value.astype(np.int64, copy=False)

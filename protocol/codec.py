@@ -68,7 +68,7 @@ def unpack(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
             payload, raw=False, use_list=True, strict_map_key=True, timestamp=0,
             max_str_len=MAX_STR_LEN, max_bin_len=max_bytes, max_array_len=MAX_ARRAY_LEN,
             max_map_len=MAX_MAP_LEN, max_ext_len=0)
-    except Exception as exc:  # msgpack raises ValueError, TypeError, its own errors...
+    except Exception as exc:  # noqa: BLE001 - msgpack raises ValueError, TypeError, its own...
         raise ProtocolError(f"payload: not a valid msgpack message "
                             f"({type(exc).__name__}: {exc})") from None
     if not isinstance(obj, dict):
@@ -147,11 +147,22 @@ def check_array(where: str, value: Any, dtype: str, ndim: int) -> np.ndarray:
     return a
 
 
+def all_finite(a: np.ndarray) -> bool:
+    """Whether a float array holds no NaN and no +-Inf (exact; raises no FP warning)."""
+    return np.count_nonzero(np.isfinite(a)) == a.size  # not .all(): 2x faster
+
+
+def bool_bytes_ok(data: bytes) -> bool:
+    """Whether every byte of a ``|b1`` array's data is 0x00 or 0x01."""
+    return not data.translate(None, b"\x00\x01")
+
+
 def check_values(where: str, a: np.ndarray) -> None:
     """Float arrays must be finite; bool arrays must hold only the bytes 0 and 1."""
-    if a.dtype.kind == "f" and np.count_nonzero(np.isfinite(a)) != a.size:  # no .all(): 2x
+    kind = a.dtype.kind
+    if kind == "f" and not all_finite(a):
         raise ProtocolError(f"{where}: contains NaN or Inf")
-    if a.dtype.kind == "b" and a.tobytes().translate(None, b"\x00\x01"):
+    if kind == "b" and not bool_bytes_ok(a.tobytes()):
         raise ProtocolError(f"{where}: bool bytes must be 0 or 1")
 
 

@@ -6,7 +6,13 @@ arrays use the map of :func:`protocol.codec.encode_array`. Constructing a messag
 checks it (a sender cannot publish what a receiver would reject), decoding checks the
 wire layout and then constructs, so both paths share one set of rules. Every failure
 is a :class:`ProtocolError` naming ``<type>.<field>``. Decoded arrays are read-only
-views of the payload; copy them to modify. ``protocol/MESSAGES.md`` is the spec.
+views of the payload (a transitions batch: of one copy of its float columns); copy them
+to modify. ``protocol/MESSAGES.md`` is the spec.
+
+Transition batches, the stream the learner ingests, have a fast path
+(:func:`_transitions_fast`) that accepts exactly what the generic rules accept, with
+fewer Python steps; whatever it does not accept goes through the generic path, which
+rejects it and names the field (``tests/test_codec.py`` checks both agree).
 
 Usage::
 
@@ -23,14 +29,33 @@ import numbers
 import re
 import time
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Self, TypeVar
 
 import numpy as np
 
 from protocol.codec import (
-    DTYPES, INT64_MAX, MAX_MAP_LEN, MAX_PAYLOAD_BYTES, MAX_STR_LEN, NAME_PATTERN, PROTOCOL_VERSION,
-    ProtocolError, check_array, check_float, check_int, check_json, check_keys, check_str,
-    check_values, decode_array, encode_array, pack, short, unpack,
+    DTYPES,
+    INT64_MAX,
+    MAX_MAP_LEN,
+    MAX_PAYLOAD_BYTES,
+    MAX_STR_LEN,
+    NAME_PATTERN,
+    PROTOCOL_VERSION,
+    ProtocolError,
+    all_finite,
+    bool_bytes_ok,
+    check_array,
+    check_float,
+    check_int,
+    check_json,
+    check_keys,
+    check_str,
+    check_values,
+    decode_array,
+    encode_array,
+    pack,
+    short,
+    unpack,
 )
 
 MAX_ROWS = 65_536
@@ -39,6 +64,9 @@ MAX_DIM = 4096
 """Most entries of one observation, action, range vector or disparity row."""
 MAX_IMAGE_SIDE = 4096
 """Largest camera frame height or width, pixels (``env.camera_*`` have the same max)."""
+
+RECORDER_COLUMNS = ("pose", "ranges_m")
+"""The optional columns of transitions: for the recorder, the learner omits them."""
 
 NO_POLICY = -1
 """``policy_version`` of transitions taken before any PolicyWeights arrived (random)."""
@@ -157,7 +185,7 @@ class Message:
         return value
 
     @classmethod
-    def from_wire(cls: type[M], wire: dict[str, Any]) -> M:
+    def from_wire(cls, wire: dict[str, Any]) -> Self:
         """Build from an unpacked map whose ``v`` and ``type`` were already checked."""
         layout = cls._layout()
         check_keys(cls.TYPE, wire, layout.required, cls.OPTIONAL)
@@ -234,6 +262,14 @@ class TransitionBatch(Message):
         _min_at_least(self, "policy_version", NO_POLICY)
         _min_at_least(self, "ranges_m", 0.0)
 
+    @classmethod
+    def from_wire(cls, wire: dict[str, Any]) -> TransitionBatch:
+        """The receive hot path: :func:`_transitions_fast` accepts a valid batch with
+        plain comparisons and one numpy pass per check; anything it does not accept
+        takes the generic path, which rejects it and names the field."""
+        msg = _transitions_fast(wire)
+        return msg if msg is not None else super().from_wire(wire)
+
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
@@ -244,6 +280,104 @@ class TransitionBatch(Message):
     @property
     def act_dim(self) -> int:
         return int(self.action.shape[1])
+
+
+_F4, _I8, _B1 = np.dtype("<f4"), np.dtype("<i8"), np.dtype("|b1")
+_TB_REQUIRED = TransitionBatch._layout().required
+_TB_KEYS = _TB_REQUIRED | TransitionBatch.OPTIONAL
+
+
+def _raw_array(obj: Any, code: str, itemsize: int, ndim: int
+               ) -> tuple[list[int], bytes] | None:
+    """``(shape, data)`` of an array wire map of dtype ``code`` with ``ndim`` dimensions,
+    each an int >= 1, and exactly ``prod(shape) * itemsize`` data bytes; None otherwise."""
+    if obj.__class__ is not dict or len(obj) != 3:
+        return None
+    shape, data = obj.get("shape"), obj.get("data")
+    if (obj.get("dtype") != code or shape.__class__ is not list or len(shape) != ndim
+            or data.__class__ is not bytes):
+        return None
+    size = itemsize
+    for s in shape:
+        if s.__class__ is not int or s < 1:
+            return None
+        size *= s
+    return (shape, data) if len(data) == size else None
+
+
+def _transitions_fast(wire: dict[str, Any]) -> TransitionBatch | None:
+    """A :class:`TransitionBatch` from a wire map (``v`` and ``type`` checked) that
+    satisfies every rule of the generic path (``from_wire`` + ``__post_init__``), or None
+    when anything differs; None never means valid, the generic path then decides.
+
+    Same rules, cheaper: the fields are matched against the one layout this type has
+    (no symbolic shapes), the four float columns are tested for NaN / Inf in one pass
+    over their bytes joined, the bool columns on their raw bytes, and the message is
+    built without re-running the checks of ``__post_init__``."""
+    keys = wire.keys()
+    if not (keys >= _TB_REQUIRED and keys <= _TB_KEYS):
+        return None
+    actor_id, seq, first_step, sent = (wire["actor_id"], wire["seq"], wire["first_step"],
+                                       wire["sent_time_ns"])
+    if not (actor_id.__class__ is int and seq.__class__ is int and first_step.__class__ is int
+            and sent.__class__ is int and 0 <= actor_id <= INT64_MAX
+            and 0 <= seq <= INT64_MAX and 0 <= first_step <= INT64_MAX
+            and 0 <= sent <= INT64_MAX):
+        return None
+    if (obs := _raw_array(wire["obs"], "<f4", 4, 2)) is None:
+        return None
+    obs_shape, obs_b = obs
+    n, obs_dim = obs_shape
+    if n > MAX_ROWS or obs_dim > MAX_DIM:
+        return None
+    rows = [n]
+    if ((nxt := _raw_array(wire["next_obs"], "<f4", 4, 2)) is None or nxt[0] != obs_shape
+            or (act := _raw_array(wire["action"], "<f4", 4, 2)) is None
+            or act[0][0] != n or act[0][1] > MAX_DIM
+            or (rew := _raw_array(wire["reward"], "<f4", 4, 1)) is None or rew[0] != rows
+            or (term := _raw_array(wire["terminated"], "|b1", 1, 1)) is None
+            or term[0] != rows
+            or (trunc := _raw_array(wire["truncated"], "|b1", 1, 1)) is None
+            or trunc[0] != rows
+            or (pv := _raw_array(wire["policy_version"], "<i8", 8, 1)) is None
+            or pv[0] != rows):
+        return None
+    floats = np.frombuffer(obs_b + act[1] + rew[1] + nxt[1], _F4)  # one copy, one check
+    flags = term[1] + trunc[1]
+    if not (all_finite(floats) and bool_bytes_ok(flags)):
+        return None
+    versions = np.frombuffer(pv[1], _I8)
+    if versions.min() < NO_POLICY:
+        return None
+    pose = wire.get("pose")
+    if pose is not None:
+        if (raw := _raw_array(pose, "<f4", 4, 2)) is None or raw[0] != [n, 3]:
+            return None
+        pose = np.frombuffer(raw[1], _F4)
+        if not all_finite(pose):
+            return None
+        pose = pose.reshape(n, 3)
+    ranges = wire.get("ranges_m")
+    if ranges is not None:
+        if ((raw := _raw_array(ranges, "<f4", 4, 2)) is None or raw[0][0] != n
+                or raw[0][1] > MAX_DIM):
+            return None
+        ranges = np.frombuffer(raw[1], _F4)
+        if not all_finite(ranges) or ranges.min() < 0.0:
+            return None
+        ranges = ranges.reshape(raw[0])
+    k_obs, k_act = n * obs_dim, n * act[0][1]
+    bools = np.frombuffer(flags, _B1)
+    msg = object.__new__(TransitionBatch)
+    msg.__dict__.update(
+        actor_id=actor_id, seq=seq, first_step=first_step, policy_version=versions,
+        obs=floats[:k_obs].reshape(obs_shape),
+        action=floats[k_obs:k_obs + k_act].reshape(act[0]),
+        reward=floats[k_obs + k_act:k_obs + k_act + n],
+        next_obs=floats[k_obs + k_act + n:].reshape(obs_shape),
+        terminated=bools[:n], truncated=bools[n:], sent_time_ns=sent, pose=pose,
+        ranges_m=ranges)
+    return msg
 
 
 @dataclass(eq=False)
@@ -483,12 +617,13 @@ def decode_transitions(payload: bytes | bytearray | memoryview,
     learner's ingest hot path; the recorder reads them)."""
     if not omit:
         return _decode_as(TransitionBatch, payload, max_bytes)
+    if omit != RECORDER_COLUMNS and not TransitionBatch.OPTIONAL.issuperset(omit):
+        raise ValueError(f"omit: {sorted(set(omit) - TransitionBatch.OPTIONAL)} are not "
+                         f"optional columns of transitions")
     wire = unpack(payload, max_bytes)
     if _message_class(wire) is not TransitionBatch:
         return _decode_as(TransitionBatch, payload, max_bytes)  # raises the usual error
     for name in omit:
-        if name not in TransitionBatch.OPTIONAL:
-            raise ValueError(f"omit: {name!r} is not an optional column of transitions")
         wire.pop(name, None)
     return TransitionBatch.from_wire(wire)
 
@@ -524,9 +659,26 @@ def decode_depth_reply(payload: bytes | bytearray | memoryview,
 
 
 __all__ = [
-    "Message", "TransitionBatch", "PolicyWeights", "EpisodeStats", "Metrics",
-    "DepthRequest", "DepthReply", "MESSAGE_TYPES", "OUTCOMES", "MAX_ROWS", "MAX_DIM",
-    "MAX_IMAGE_SIDE", "NO_POLICY", "ProtocolError", "PROTOCOL_VERSION", "decode", "decode_transitions",
-    "decode_weights", "decode_episode", "decode_metrics", "decode_depth_request",
+    "MAX_DIM",
+    "MAX_IMAGE_SIDE",
+    "MAX_ROWS",
+    "MESSAGE_TYPES",
+    "NO_POLICY",
+    "OUTCOMES",
+    "PROTOCOL_VERSION",
+    "DepthReply",
+    "DepthRequest",
+    "EpisodeStats",
+    "Message",
+    "Metrics",
+    "PolicyWeights",
+    "ProtocolError",
+    "TransitionBatch",
+    "decode",
     "decode_depth_reply",
+    "decode_depth_request",
+    "decode_episode",
+    "decode_metrics",
+    "decode_transitions",
+    "decode_weights",
 ]

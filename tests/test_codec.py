@@ -18,11 +18,28 @@ from hypothesis.extra import numpy as hnp
 
 from protocol import codec
 from protocol.messages import (
-    MAX_ROWS, MESSAGE_TYPES, NO_POLICY, DepthReply, DepthRequest, EpisodeStats, Message,
-    Metrics, PolicyWeights, ProtocolError, TransitionBatch, decode, decode_depth_reply,
-    decode_depth_request, decode_episode, decode_metrics, decode_transitions,
+    MAX_DIM,
+    MAX_ROWS,
+    MESSAGE_TYPES,
+    NO_POLICY,
+    RECORDER_COLUMNS,
+    DepthReply,
+    DepthRequest,
+    EpisodeStats,
+    Message,
+    Metrics,
+    PolicyWeights,
+    ProtocolError,
+    TransitionBatch,
+    decode,
+    decode_depth_reply,
+    decode_depth_request,
+    decode_episode,
+    decode_metrics,
+    decode_transitions,
     decode_weights,
 )
+from protocol.messages import _transitions_fast as transitions_fast
 
 ROOT = Path(__file__).resolve().parents[1]
 FUZZ = settings(max_examples=300, deadline=None,
@@ -146,10 +163,11 @@ def decode_or_reject(payload: bytes) -> Message | None:
 
 def batch(n: int = 4, obs_dim: int = 3, act_dim: int = 2, **changes) -> TransitionBatch:
     rng = np.random.default_rng(n)
-    fields = dict(actor_id=1, seq=7, first_step=100, policy_version=np.arange(n),
-                  obs=rng.standard_normal((n, obs_dim)), action=rng.uniform(-1, 1, (n, act_dim)),
-                  reward=rng.standard_normal(n), next_obs=rng.standard_normal((n, obs_dim)),
-                  terminated=np.zeros(n, bool), truncated=np.ones(n, bool))
+    fields = {"actor_id": 1, "seq": 7, "first_step": 100, "policy_version": np.arange(n),
+              "obs": rng.standard_normal((n, obs_dim)),
+              "action": rng.uniform(-1, 1, (n, act_dim)), "reward": rng.standard_normal(n),
+              "next_obs": rng.standard_normal((n, obs_dim)), "terminated": np.zeros(n, bool),
+              "truncated": np.ones(n, bool)}
     fields.update(changes)
     return TransitionBatch(**fields)
 
@@ -439,11 +457,238 @@ def test_error_messages_stay_short_on_hostile_input():
     assert len(str(err)) < 300
 
 
+# -- the transitions fast path: it accepts exactly what the generic path accepts ----------
+
+def generic_transitions(w: dict) -> TransitionBatch | None:
+    """The generic decoder (``Message.from_wire`` + ``__post_init__``), None on rejection."""
+    try:
+        return Message.from_wire.__func__(TransitionBatch, w)
+    except ProtocolError:
+        return None
+
+
+FLOAT_COLUMNS = ("obs", "action", "reward", "next_obs", "pose", "ranges_m")
+
+
+@st.composite
+def transitions_wire_mutations(draw) -> dict:
+    """The wire map of a valid batch, then none, one or several of the edits a hostile or
+    broken sender could make: NaN / Inf / a negative range in any float column, a bad
+    bool byte, a policy version < -1, shape entries that are bools, floats, negative,
+    zero or huge, a wrong dtype, extra or missing keys, any msgpack value anywhere."""
+    w = wire(draw(transition_batches()))
+    arrays = [k for k, v in w.items() if isinstance(v, dict)]
+
+    def column(names, itemsize: int) -> dict | None:
+        """One of the array maps ``names`` that still holds whole elements, if any."""
+        names = [k for k in names if isinstance(w.get(k), dict)
+                 and isinstance(w[k].get("data"), bytes) and w[k]["data"]
+                 and len(w[k]["data"]) % itemsize == 0]
+        return w[draw(st.sampled_from(names))] if names else None
+
+    for _ in range(draw(st.integers(0, 3))):
+        kind = draw(st.sampled_from(["float", "bool", "version", "shape", "dtype", "key",
+                                     "scalar", "value", "array_value", "drop", "nil"]))
+        name = draw(st.sampled_from(arrays))
+        a = w[name] if isinstance(w.get(name), dict) else None
+        if kind == "float" and (col := column(FLOAT_COLUMNS, 4)) is not None:
+            x = np.frombuffer(col["data"], np.float32).copy()
+            x[draw(st.integers(0, x.size - 1))] = draw(st.sampled_from(
+                [math.nan, math.inf, -math.inf, -1.0, -0.0, 3.4e38]))
+            col["data"] = x.tobytes()
+        elif kind == "bool" and (col := column(["terminated", "truncated"], 1)) is not None:
+            b = bytearray(col["data"])
+            b[draw(st.integers(0, len(b) - 1))] = draw(st.integers(0, 255))
+            col["data"] = bytes(b)
+        elif kind == "version" and (col := column(["policy_version"], 8)) is not None:
+            v = np.frombuffer(col["data"], np.int64).copy()
+            v[draw(st.integers(0, v.size - 1))] = draw(st.sampled_from([-2, -1, 0, 2**62]))
+            col["data"] = v.tobytes()
+        elif (kind == "shape" and a is not None and isinstance(a.get("shape"), list)
+              and a["shape"] and all(type(d) is int for d in a["shape"])):
+            shape = list(a["shape"])
+            i = draw(st.integers(0, len(shape) - 1))
+            shape[i] = draw(st.sampled_from([True, False, float(shape[i]), -shape[i], 0,
+                                             shape[i] + 1, 2**64 - 1, "4", None]))
+            a["shape"] = draw(st.sampled_from([shape, shape[:1], [*shape, 1]]))
+        elif kind == "dtype" and a is not None:
+            a["dtype"] = draw(st.sampled_from([*sorted(codec.DTYPES), ">f4", "f4", 4]))
+        elif kind == "scalar":
+            w[draw(st.sampled_from(["actor_id", "seq", "first_step", "sent_time_ns"]))] = \
+                draw(st.sampled_from([-1, 0, 2**63 - 1, 2**63, 2**64 - 1, True, 1.0, None, "1"]))
+        elif kind == "key":
+            w[draw(st.sampled_from(["poses", "extra", "v2"]))] = draw(msgpack_values)
+        elif kind == "value" and w:
+            w[draw(st.sampled_from(sorted(w)))] = draw(msgpack_values)
+        elif kind == "array_value" and a is not None:
+            a[draw(st.sampled_from(["dtype", "shape", "data", "x"]))] = draw(msgpack_values)
+        elif kind == "drop" and w:
+            w.pop(draw(st.sampled_from(sorted(w))))
+        elif kind == "nil" and w:
+            w[draw(st.sampled_from(sorted(w)))] = None
+    return w
+
+
+def assert_paths_agree(w: dict) -> bool:
+    """Fast and generic path on copies of ``w``: the same verdict and the same message
+    (the fast path may only decline, never accept, what the generic path rejects)."""
+    expected = generic_transitions(msgpack.unpackb(repack(w)))
+    got = transitions_fast(msgpack.unpackb(repack(w)))
+    if expected is None:
+        assert got is None, f"the fast path accepted what the generic path rejects: {w}"
+        return False
+    assert got is not None, f"a valid batch missed the fast path: {w}"
+    assert_same(got, expected)
+    assert all(not getattr(got, f).flags.writeable for f in TransitionBatch.ARRAYS
+               if getattr(got, f) is not None)
+    return True
+
+
+@given(transitions_wire_mutations())
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_fast_transitions_path_agrees_with_the_generic_path(w):
+    assert_paths_agree(w)
+
+
+ODD_VALUES = [None, True, False, -2, -1, 0, 1, 3, 2**63 - 1, 2**63, 2**64 - 1, 1.0, -0.0,
+              math.nan, math.inf, "x", "<f4", b"\x00", [], [1], [3, 2], {}, {"a": 1}]
+
+
+def single_edits(w0: dict):
+    """Every one-place edit of a transitions wire map: each field replaced by each odd
+    value or dropped, the same inside each array map, each shape entry changed, a
+    NaN / Inf / negative value at each end of each float column, each bad bool byte."""
+    def edited(change):
+        w = msgpack.unpackb(repack(w0))
+        change(w)
+        return w
+    for key in sorted(w0):
+        yield edited(lambda w, k=key: w.pop(k))
+        for value in ODD_VALUES:
+            yield edited(lambda w, k=key, v=value: w.__setitem__(k, v))
+        if not isinstance(w0[key], dict):
+            continue
+        for sub in ("dtype", "shape", "data"):
+            yield edited(lambda w, k=key, s=sub: w[k].pop(s))
+            for value in [*ODD_VALUES, *sorted(codec.DTYPES)]:
+                yield edited(lambda w, k=key, s=sub, v=value: w[k].__setitem__(s, v))
+        yield edited(lambda w, k=key: w[k].__setitem__("x", 1))
+        for i in range(len(w0[key]["shape"])):
+            for value in (True, 0, -1, 1.0, 2**64 - 1, None, "2"):
+                yield edited(lambda w, k=key, i=i, v=value: w[k]["shape"].__setitem__(i, v))
+            for delta in (-1, 1):
+                yield edited(lambda w, k=key, i=i, d=delta: w[k]["shape"].__setitem__(
+                    i, w[k]["shape"][i] + d))
+        yield edited(lambda w, k=key: w[k]["shape"].append(1))
+        if len(w0[key]["shape"]) == 2:  # the same element count, another shape
+            a, b = w0[key]["shape"]
+            for shape in ([b, a], [a * b, 1], [1, a * b]):
+                yield edited(lambda w, k=key, s=shape: w[k].__setitem__("shape", s))
+            item = np.dtype(w0[key]["dtype"]).itemsize  # one column more, data to match
+            yield edited(lambda w, k=key, a=a, b=b, i=item: w[k].update(
+                shape=[a, b + 1], data=bytes(a * (b + 1) * i)))
+        yield edited(lambda w, k=key: w[k].__setitem__("data", w[k]["data"][:-1]))
+        yield edited(lambda w, k=key: w[k].__setitem__("data", w[k]["data"] + b"\x00"))
+        dtype = np.dtype(w0[key]["dtype"])
+        bads = {"f": [math.nan, math.inf, -math.inf, -1.0], "b": [2, 255],
+                "i": [-2, -(2**63)]}[dtype.kind]
+        for pos in (0, -1):
+            for bad in bads:
+                def poke(w, k=key, p=pos, b=bad, dt=dtype):
+                    x = np.frombuffer(w[k]["data"], np.uint8 if dt.kind == "b" else dt).copy()
+                    x[p] = b
+                    w[k]["data"] = x.tobytes()
+                yield edited(poke)
+    for key in ("poses", "Obs", ""):
+        yield edited(lambda w, k=key: w.__setitem__(k, 1))
+
+
+def test_every_single_edit_gets_the_same_verdict_on_both_paths():
+    good = batch(3, 2, 2, pose=np.zeros((3, 3)), ranges_m=np.ones((3, 4)))
+    for base in (wire(good), wire(batch(3, 2, 2))):
+        assert assert_paths_agree(base)
+        verdicts = [assert_paths_agree(w) for w in single_edits(base)]
+        assert len(verdicts) > 500 and 0 < sum(verdicts) < len(verdicts) / 4
+
+
+@pytest.mark.parametrize("omit", [(), RECORDER_COLUMNS, ("pose",), ("ranges_m",)])
+def test_fast_path_rejects_every_bad_column_with_the_generic_error(omit):
+    """Each bad value in each column is rejected, with or without the recorder columns
+    omitted, naming the field; an omitted column is dropped unread."""
+    good = batch(4, 3, 2, pose=np.zeros((4, 3)), ranges_m=np.ones((4, 5)))
+    back = decode_transitions(good.encode(), omit=omit)
+    for name in RECORDER_COLUMNS:
+        assert (getattr(back, name) is None) == (name in omit)
+    for field in ("obs", "action", "reward", "next_obs", "pose", "ranges_m"):
+        for bad in (math.nan, math.inf, -math.inf):
+            w = wire(good)
+            x = np.frombuffer(w[field]["data"], np.float32).copy()
+            x[len(x) // 2] = bad
+            w[field]["data"] = x.tobytes()
+            if field in omit:
+                assert getattr(decode_transitions(repack(w), omit=omit), field) is None
+                continue
+            with pytest.raises(ProtocolError, match=rf"transitions\.{field}: contains NaN"):
+                decode_transitions(repack(w), omit=omit)
+    for field in ("terminated", "truncated"):
+        w = wire(good)
+        w[field]["data"] = b"\x00\x01\x02\x00"
+        with pytest.raises(ProtocolError, match=rf"transitions\.{field}: bool bytes"):
+            decode_transitions(repack(w), omit=omit)
+    w = wire(good)
+    w["ranges_m"]["data"] = (-np.ones(20, np.float32)).tobytes()
+    if "ranges_m" not in omit:
+        with pytest.raises(ProtocolError, match=r"transitions\.ranges_m: must be >= 0"):
+            decode_transitions(repack(w), omit=omit)
+    for shape, match in [([True, 3], "non-negative ints"), ([4.0, 3], "non-negative ints"),
+                         ([4, 3, 1], "expected 2 dimension"),
+                         ([0, 3], "data bytes do not match"), ([2, 6], r"\(N=4, obs_dim=3\)")]:
+        w = wire(good)
+        w["next_obs"]["shape"] = shape
+        with pytest.raises(ProtocolError, match=match):
+            decode_transitions(repack(w), omit=omit)
+    with pytest.raises(ValueError, match="not optional columns"):
+        decode_transitions(good.encode(), omit=("obs",))
+
+
+def test_size_limits_hold_on_the_fast_path():
+    b = batch(MAX_ROWS, 14, 2)
+    w = msgpack.unpackb(b.encode())
+    assert_same(transitions_fast(w), b)
+    obs = np.frombuffer(w["obs"]["data"], np.float32).copy()
+    obs[-1] = math.nan
+    w["obs"]["data"] = obs.tobytes()
+    assert transitions_fast(w) is None
+    # One row or one column past a limit (consistent shapes and data otherwise).
+    arr = codec.encode_array
+    for n, obs_dim, act_dim, n_ranges, match in [
+            (MAX_ROWS + 1, 1, 1, 1, r"N = 65537 is outside"),
+            (1, MAX_DIM + 1, 1, 1, r"obs_dim = 4097 is outside"),
+            (1, 1, MAX_DIM + 1, 1, r"act_dim = 4097 is outside"),
+            (1, 1, 1, MAX_DIM + 1, r"n_ranges = 4097 is outside"),
+            (1, MAX_DIM, MAX_DIM, MAX_DIM, None)]:
+        w = wire(batch(1, 1, 1, pose=np.zeros((1, 3)), ranges_m=np.zeros((1, 1))))
+        w.update(obs=arr(np.zeros((n, obs_dim), np.float32)),
+                 next_obs=arr(np.zeros((n, obs_dim), np.float32)),
+                 action=arr(np.zeros((n, act_dim), np.float32)),
+                 reward=arr(np.zeros(n, np.float32)), terminated=arr(np.zeros(n, bool)),
+                 truncated=arr(np.zeros(n, bool)), policy_version=arr(np.zeros(n, np.int64)),
+                 pose=arr(np.zeros((n, 3), np.float32)),
+                 ranges_m=arr(np.zeros((n, n_ranges), np.float32)))
+        w = msgpack.unpackb(repack(w))
+        assert (transitions_fast(w) is None) == (match is not None)
+        if match:
+            with pytest.raises(ProtocolError, match=match):
+                decode(repack(w))
+        else:
+            assert len(decode(repack(w))) == 1
+
+
 # -- the spec and the hot path ------------------------------------------------------------
 
 def test_messages_md_hex_example_decodes_as_described():
     text = (ROOT / "protocol" / "MESSAGES.md").read_text()
-    block = re.search(r"```hex\n(.*?)```", text, re.S).group(1)
+    block = re.search(r"```hex\n(.*?)```", text, re.DOTALL).group(1)
     msg = decode(bytes.fromhex("".join(block.split())))
     assert isinstance(msg, Metrics)
     assert (msg.component, msg.values, msg.time_ns) == ("actor-3", {"episodes": 2},

@@ -121,3 +121,60 @@ def test_state_into_a_smaller_buffer_keeps_the_newest():
     assert stored_rewards(b).tolist() == [8, 5, 6, 7]  # the oldest (4) went first
     with pytest.raises(ReplayError, match="obs_dim"):
         ReplayBuffer(4, OBS + 1, ACT).load_state_dict(a.state_dict())
+
+
+def test_checked_batches_are_still_sized_and_range_checked():
+    """checked=True (decoded batches) skips the dtype / finiteness checks the codec made,
+    not the checks against this buffer: a bad batch leaves it unchanged."""
+    buf = ReplayBuffer(5, OBS, ACT)
+    assert buf.add_batch(**batch(4), actor_id=2, policy_version=np.arange(4),
+                         checked=True) == 4
+    before = buf.state_dict()
+    for bad, ids, fragment in [({"action": np.full((3, ACT), 1.5, np.float32)}, 2,
+                                "action: values must lie in [-1, 1]"),
+                               ({"action": np.zeros((3, ACT + 1), np.float32)}, 2,
+                                "expected 4 / 2 columns"),
+                               ({}, 2**63, "actor_id: 9223372036854775808 does not fit"),
+                               ({}, True, "actor_id: expected an int")]:
+        with pytest.raises(ReplayError) as exc:
+            buf.add_batch(**{**batch(3, start=50), **bad}, actor_id=ids, policy_version=0,
+                          checked=True)
+        assert fragment in str(exc.value)
+        after = buf.state_dict()
+        assert all(np.array_equal(before[k], after[k])
+                   for k in ("rows", "actor_id", "policy_version"))
+    buf.add_batch(**batch(3, start=4), actor_id=9, policy_version=np.arange(3) + 10,
+                  checked=True)  # wraps: slots 4, 0, 1
+    st = buf.state_dict()
+    assert stored_rewards(buf).tolist() == [5, 6, 2, 3, 4]
+    assert st["actor_id"].tolist() == [9, 9, 2, 2, 9]
+    assert st["policy_version"].tolist() == [11, 12, 2, 3, 10]
+
+
+def test_ingest_policy_lag_is_exact_over_many_batches():
+    """Policy lag = mean of (updates at ingest - version) over rows that acted with
+    weights (version >= 0), whichever way the per-batch figures are folded."""
+    from learner.ingest import LAG_FOLD_BATCHES, Ingest
+    from protocol.keys import Keys
+    from protocol.messages import NO_POLICY, TransitionBatch
+
+    keys, rng, n = Keys("lagtest"), np.random.default_rng(3), 8
+    ingest = Ingest(keys, ReplayBuffer(1000, 14, 2))
+    assert ingest.take_policy_lag() == 0.0
+    lag_sum, lag_rows = 0, 0
+    for seq in range(2 * LAG_FOLD_BATCHES + 7):
+        versions = rng.integers(NO_POLICY, 40, n) if seq % 5 else np.full(n, NO_POLICY)
+        updates = 40 + 3 * seq
+        msg = TransitionBatch(
+            actor_id=0, seq=seq, first_step=seq * n, policy_version=versions,
+            obs=np.zeros((n, 14), np.float32), action=np.zeros((n, 2), np.float32),
+            reward=np.zeros(n, np.float32), next_obs=np.zeros((n, 14), np.float32),
+            terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
+        assert ingest.ingest(keys.transitions(0), msg.encode(), updates) == n
+        acted = versions[versions != NO_POLICY]
+        lag_sum, lag_rows = lag_sum + int((updates - acted).sum()), lag_rows + acted.size
+        if seq in (3, LAG_FOLD_BATCHES + 1):  # a metrics period ends mid-way
+            assert ingest.take_policy_lag() == pytest.approx(lag_sum / lag_rows)
+            lag_sum, lag_rows = 0, 0
+    assert ingest.take_policy_lag() == pytest.approx(lag_sum / lag_rows)
+    assert ingest.take_policy_lag() == 0.0
