@@ -8,6 +8,11 @@ the same frame, for as long as it takes: an observation is never invented. A ``s
 :class:`DepthServiceStopped`) so that the actor can still shut down. A reply that says
 the frame is bad, or that does not fit this run (another number of beams), raises
 :class:`DepthServiceError`: asking again would give the same answer.
+
+Each frame costs one Zenoh round trip on top of the service's batch, so the client keeps
+that short: one :class:`zenoh.Querier` declared once (not one per frame, as
+``Session.get`` does), no reply consolidation, and the first reply is taken as it
+arrives (a consolidating ``get`` holds it back until the service's final message).
 """
 
 from __future__ import annotations
@@ -22,7 +27,6 @@ import zenoh
 from protocol.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import DepthRequest, ProtocolError, decode_depth_reply
-from protocol.session import query_one
 
 log = logging.getLogger("zenav.depth_client")
 
@@ -60,6 +64,8 @@ class DepthServiceClient:
         self.session, self.actor_id, self.stop = session, int(actor_id), stop
         self.key = Keys(cfg.run.name).depth_infer
         self.timeout_s = cfg.depth.timeout_s
+        self._querier = session.declare_querier(
+            self.key, consolidation=zenoh.ConsolidationMode.NONE, timeout=self.timeout_s)
         self.n_beams = cfg.env.n_beams
         self.retry_interval_s = retry_interval_s
         self.frame_id = 0
@@ -83,11 +89,7 @@ class DepthServiceClient:
                                           f"the depth service (frame {frame_id})")
             t0 = time.monotonic()
             self.queries += 1
-            try:
-                answer = query_one(self.session, self.key, payload, self.timeout_s)
-            except RuntimeError as exc:  # a Zenoh error reply: the request was not valid
-                raise DepthServiceError(f"actor {self.actor_id}: depth service refused frame "
-                                        f"{frame_id}: {exc}") from None
+            answer = self._ask(payload, frame_id)
             now = time.monotonic()
             if answer is not None:
                 ranges = self._check(answer, frame_id)
@@ -118,6 +120,18 @@ class DepthServiceClient:
                     time.sleep(pause)
             self.waited_s += time.monotonic() - t0
 
+    def _ask(self, payload: bytes, frame_id: int) -> bytes | None:
+        """The first reply's payload; None when no service answered within the timeout
+        (or none serves the key). A Zenoh error reply (the request was not valid) raises
+        DepthServiceError."""
+        for reply in self._querier.get(payload=payload):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            why = reply.err.payload.to_string() if reply.err is not None else "unknown error"
+            raise DepthServiceError(f"actor {self.actor_id}: depth service refused frame "
+                                    f"{frame_id}: {why}")
+        return None
+
     def _check(self, payload: bytes, frame_id: int) -> np.ndarray:
         try:
             reply = decode_depth_reply(payload)
@@ -143,6 +157,13 @@ class DepthServiceClient:
                 "timeouts": self.timeouts, "waited_s": self.waited_s,
                 "round_trip_ms": 1000.0 * self._round_trip_s / self.replies if self.replies else 0.0,
                 "model_ms": self.model_ms}
+
+    def close(self) -> None:
+        """Undeclare the querier (closing the session does it too)."""
+        try:
+            self._querier.undeclare()
+        except zenoh.ZError:  # already undeclared, or the session is closed
+            pass
 
 
 __all__ = ["DepthServiceClient", "DepthServiceError", "DepthServiceStopped"]

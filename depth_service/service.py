@@ -1,40 +1,48 @@
 """The depth service: camera frames from every actor -> pseudo-laser ranges, batched.
 
 It serves the queryable ``zenav/<run>/depth/infer`` (query ``depth_request``, reply
-``depth_reply``, see protocol/MESSAGES.md):
+``depth_reply``, see protocol/MESSAGES.md). Dynamic batching, as inference servers do it:
 
-1. on a Zenoh thread, each query is decoded and validated. A payload that is not a
-   ``depth_request`` gets a Zenoh error reply; a request whose frame is not this run's
-   camera size (``env.camera_width`` x ``env.camera_height``) gets a ``depth_reply``
-   with ``error`` set. Both are counted per reason and logged now and then; valid
-   requests go into a queue *with their Query object*.
-2. one worker thread batches: it opens a batch with the oldest request, then waits for
-   more until the batch holds ``depth.max_batch`` frames, or ``depth.max_wait_ms`` passed
-   since it opened, or every actor seen in the last ``ACTIVE_WINDOW_S`` has a frame in it
-   (an actor waits for its reply before it sends the next frame, so no more can come:
-   waiting longer would only add latency); it then takes whatever else is queued, up to
-   ``max_batch``, without waiting.
+1. intake, on the Zenoh thread that receives the query: decode and validate. A payload
+   that is not a ``depth_request`` gets a Zenoh error reply; a request whose frame is not
+   this run's camera size (``env.camera_width`` x ``env.camera_height``) gets a
+   ``depth_reply`` with ``error`` set. Both are counted per reason and logged now and
+   then. A valid request joins the pending list *with its Query object*. The intake
+   never waits for the model: while a forward pass runs (torch releases the GIL) the
+   next batch is received and decoded here, and the worker is woken only when the
+   batch it waits for is complete (not once per frame).
+2. one worker thread runs the model. As soon as the model is free it takes what is
+   pending, without waiting, unless an actor that is expected *soon* is still missing:
+   an actor waits for its reply before it sends its next frame, so the service learns
+   each actor's turnaround (reply sent -> its next frame here; the low quartile of its
+   latest eight, so that jitter does not cut the wait short) and, while the batch is
+   not full, waits for the actors in flight whose next frame is predicted before
+   ``depth.max_wait_ms`` from when the batch opened (a waited-for frame shares the
+   batch's fixed cost instead of paying a forward pass of its own). It never waits for
+   an actor predicted later (one that steps its simulation for longer), nor for one
+   that missed its prediction by ``max_wait_ms`` (an episode reset, a stall, a dead
+   actor), nor past the deadline. A batch holds at most ``depth.max_batch`` frames.
 3. one forward pass (:class:`~depth_service.pseudo_laser.PseudoLaser`, in
-   ``torch.inference_mode``, on ``depth.device``) for the whole batch; each query gets
-   its own ranges and disparity row, replied from the worker thread, and is then
-   finalised with ``Query.drop()``. (zenoh-python 1.10 lets a Query be answered later
-   from any thread; until it is dropped the asker's ``get`` stays open and, with the
-   default consolidation, holds the reply back until its timeout.)
+   ``torch.inference_mode``, on ``depth.device``) for the whole batch (frames copied
+   into one reused input buffer); each query gets its own ranges and disparity row,
+   replied from the worker thread at once, and is then finalised with ``Query.drop()``.
+   (zenoh-python 1.10 lets a Query be answered later from any thread; the actor's
+   client takes the first reply without waiting for the final.)
 
 Every second it publishes ``metrics/depth``: frames/s, totals, a batch-size histogram
-(power-of-two buckets), queue wait and model time (mean / p95 over the second),
-rejections per reason, queue depth and active actors. It holds the liveliness token
-``alive/depth/<ident>``.
+(power-of-two buckets), queue wait (arrival -> forward pass), batch fill time (batch
+opened -> forward pass), model time (mean / p95 over the second) and the model's busy
+fraction, rejections per reason, queue depth and active actors. It holds the liveliness
+token ``alive/depth/<ident>``.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,14 +54,22 @@ from depth_service.model import DepthNet
 from depth_service.pseudo_laser import PseudoLaser
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import DepthReply, DepthRequest, Metrics, ProtocolError, decode_depth_request
+from protocol.messages import (
+    DepthReply,
+    DepthRequest,
+    Metrics,
+    ProtocolError,
+    decode_depth_request,
+)
 from protocol.session import declare_alive, metrics_publisher
 
 log = logging.getLogger("zenav.depth")
 
 METRICS_PERIOD_S = 1.0
-ACTIVE_WINDOW_S = 2.0  # an actor that sent a frame this recently is expected to send more
+ACTIVE_WINDOW_S = 2.0  # metrics: an actor that sent a frame this recently is active
+FORGET_S = 60.0  # an actor silent this long is forgotten (its turnaround too)
 POLL_S = 0.1  # worker wake-up when idle (metrics, stop)
+TURNAROUND_SAMPLES = 8  # an actor's turnaround estimate: low quartile of its latest samples
 
 
 @dataclass
@@ -63,6 +79,22 @@ class _Pending:
     query: zenoh.Query
     request: DepthRequest
     arrived: float  # time.monotonic()
+
+
+@dataclass
+class _Asker:
+    """What the service knows of one actor's rhythm (guarded by the service's lock)."""
+
+    last_seen: float  # its latest frame's arrival
+    replied_at: float | None = None  # its latest answer went out; None: a frame is pending
+    samples: deque = field(default_factory=lambda: deque(maxlen=TURNAROUND_SAMPLES))
+    turnaround_s: float = 0.0  # reply -> next frame, low quartile of the samples (0: none)
+
+    def arrived(self, now: float) -> None:
+        if self.replied_at is not None:  # its answer -> this frame
+            self.samples.append(now - self.replied_at)
+            self.turnaround_s = sorted(self.samples)[(len(self.samples) - 1) // 4]
+        self.last_seen, self.replied_at = now, None
 
 
 def _bucket(size: int) -> str:
@@ -83,6 +115,7 @@ class ServiceStats:
     batch_sizes: Counter = field(default_factory=Counter)  # size -> batches
     model_s: float = 0.0  # forward passes, in all
     wait_ms: list[float] = field(default_factory=list)  # this period, per frame
+    fill_ms: list[float] = field(default_factory=list)  # this period, per batch
     model_ms: list[float] = field(default_factory=list)  # this period, per batch
 
 
@@ -111,13 +144,19 @@ class DepthService:
                                  e.range_max_m, band=d.row_band, device=d.device)
         self.laser(np.zeros(self.frame_shape, np.uint8))  # warm-up: first query pays nothing
         self._threads = torch.get_num_threads()  # the process's setting (depth.threads)
+        self._inputs = np.zeros((0, *self.frame_shape), np.uint8)  # reused batch buffer
         self.stats = ServiceStats()
-        self._lock = threading.Lock()  # stats and _last_seen, shared with Zenoh threads
-        self._last_seen: dict[int, float] = {}
-        self._queue: queue.Queue[_Pending] = queue.Queue()
+        # one lock for the stats, the pending frames and the askers; the condition wakes
+        # the worker when len(_pending) reaches _wake_at
+        self._lock = threading.Lock()
+        self._ready = threading.Condition(self._lock)
+        self._pending: list[_Pending] = []
+        self._wake_at = 1
+        self._askers: dict[int, _Asker] = {}
         self._stop = threading.Event()
         self._period_start = time.monotonic()
         self._frames_at_period = 0
+        self._model_s_at_period = 0.0
         self._metrics = metrics_publisher(session, self.keys, "depth")
         self._worker = threading.Thread(target=self._serve, name="depth-batcher", daemon=True)
         self._worker.start()
@@ -153,8 +192,14 @@ class DepthService:
             return
         now = time.monotonic()
         with self._lock:
-            self._last_seen[request.actor_id] = now
-        self._queue.put(_Pending(query, request, now))
+            asker = self._askers.get(request.actor_id)
+            if asker is None:
+                self._askers[request.actor_id] = _Asker(now)
+            else:
+                asker.arrived(now)
+            self._pending.append(_Pending(query, request, now))
+            if len(self._pending) >= self._wake_at:
+                self._ready.notify()
 
     def _finish(self, query: zenoh.Query, reply: DepthReply | None = None,
                 error: str | None = None) -> None:
@@ -164,78 +209,119 @@ class DepthService:
                 query.reply(self.keys.depth_infer, reply.encode())
             else:
                 query.reply_err(error or "depth service error")
-        except Exception as exc:  # the asker gave up or the session is closing
+        except zenoh.ZError as exc:  # the asker gave up or the session is closing
             log.debug("could not answer a depth query: %s", exc)
         finally:
             query.drop()
 
     # -- batching (worker thread) -------------------------------------------------------
 
-    def _expected_batch(self) -> int:
-        """Frames to wait for: the actors active lately (each sends one frame at a time)."""
-        now = time.monotonic()
-        with self._lock:
-            active = sum(now - t <= ACTIVE_WINDOW_S for t in self._last_seen.values())
-        return min(max(active, 1), self.max_batch)
+    def _coming(self, now: float, deadline: float) -> tuple[int, float]:
+        """Actors in flight (answered, next frame not here yet) whose next frame is
+        predicted before ``deadline`` (the reply time plus the low quartile of the actor's
+        latest turnarounds, so that jitter does not stop the wait; 0 while not known
+        yet), and when the first of them stops being expected: an actor that missed its
+        prediction by ``max_wait`` is away (an episode reset, a stall, gone) and is not
+        waited for until it sends again. Called with the lock held."""
+        coming, until = 0, deadline
+        for a in self._askers.values():
+            if a.replied_at is None:
+                continue
+            predicted = a.replied_at + a.turnaround_s
+            if predicted <= deadline and now <= predicted + self.max_wait_s:
+                coming += 1
+                until = min(until, predicted + self.max_wait_s)
+        return coming, until
 
-    def _collect(self, first: _Pending) -> list[_Pending]:
-        batch, target = [first], self._expected_batch()
-        # from when the batch opens, not from the first frame's arrival: frames that queued
-        # during the last forward pass must not close the batch before the others, who
-        # just got their replies, can send their next frames
-        deadline = time.monotonic() + self.max_wait_s
-        while len(batch) < target:
-            remaining = deadline - time.monotonic()
-            try:
-                batch.append(self._queue.get(timeout=remaining) if remaining > 0
-                             else self._queue.get_nowait())
-            except queue.Empty:
-                break
-        while len(batch) < self.max_batch:  # whatever else is already here
-            try:
-                batch.append(self._queue.get_nowait())
-            except queue.Empty:
-                break
-        return batch
+    def _next_batch(self) -> tuple[list[_Pending], float]:
+        """The next batch (empty after an idle ``POLL_S`` or on stop) and when it opened."""
+        with self._ready:
+            if not self._pending:
+                self._wake_at = 1
+                self._ready.wait(POLL_S)
+                if not self._pending or self._stop.is_set():
+                    return [], 0.0
+            opened = now = time.monotonic()
+            # from when the batch opens, not from the first frame's arrival: frames that
+            # queued during the last forward pass must not close the batch before the
+            # others, who just got their replies, can send their next frames
+            deadline = opened + self.max_wait_s
+            while len(self._pending) < self.max_batch and now < deadline:
+                coming, until = self._coming(now, deadline)
+                want = min(len(self._pending) + coming, self.max_batch)
+                if want <= len(self._pending) or self._stop.is_set():
+                    break
+                self._wake_at = want
+                self._ready.wait(max(until - now, 0.0) + 1e-4)
+                now = time.monotonic()
+            self._wake_at = 1
+            batch = self._pending[:self.max_batch]
+            del self._pending[:self.max_batch]
+        return batch, opened
 
-    def _infer(self, batch: list[_Pending]) -> None:
+    def _infer(self, batch: list[_Pending], opened: float) -> None:
         start = time.monotonic()
-        rgb = np.stack([p.request.rgb for p in batch])
+        n = len(batch)
+        if len(self._inputs) < n:
+            self._inputs = np.empty((n, *self.frame_shape), np.uint8)
+        rgb = np.stack([p.request.rgb for p in batch], out=self._inputs[:n])
         t0 = time.perf_counter()
         try:
             ranges, disp = self.laser.infer(rgb)
         except Exception as exc:  # e.g. CUDA out of memory: fail these frames, keep serving
-            log.exception("depth forward pass failed for a batch of %d", len(batch))
+            log.exception("depth forward pass failed for a batch of %d", n)
+            with self._lock:
+                self._answered(batch, time.monotonic())
             for p in batch:
                 self._reject("model_error", str(exc))
                 self._finish(p.query, DepthReply.failure(p.request.actor_id, p.request.frame_id,
                                                          f"depth model failed: {exc}"))
             return
         model_ms = 1000.0 * (time.perf_counter() - t0)
+        replies = []
+        for p, r, row in zip(batch, ranges, disp):
+            try:
+                replies.append(DepthReply(p.request.actor_id, p.request.frame_id, r,
+                                          model_ms=model_ms, disparity=row))
+            except ProtocolError as exc:  # e.g. a NaN out of the model: say so, go on
+                self._reject("bad_output", str(exc))
+                replies.append(DepthReply.failure(p.request.actor_id, p.request.frame_id,
+                                                  f"depth model gave no valid ranges: {exc}"))
         with self._lock:  # counted before the replies go out: an asker sees it counted
             s = self.stats
-            s.frames += len(batch)
+            s.frames += n
             s.batches += 1
-            s.batch_sizes[len(batch)] += 1
+            s.batch_sizes[n] += 1
             s.model_ms.append(model_ms)
             s.model_s += model_ms / 1000.0
+            s.fill_ms.append(1000.0 * (start - opened))
             s.wait_ms.extend(1000.0 * (start - p.arrived) for p in batch)
-        for p, r, row in zip(batch, ranges, disp):
-            self._finish(p.query, DepthReply(p.request.actor_id, p.request.frame_id, r,
-                                             model_ms=model_ms, disparity=row))
+            self._answered(batch, time.monotonic())
+        for p, reply in zip(batch, replies):
+            self._finish(p.query, reply)
+
+    def _answered(self, batch: list[_Pending], now: float) -> None:
+        """Note that these actors' answers go out now (before they do: an actor's next
+        frame can come back before the last reply of the batch is sent). Called with the
+        lock held."""
+        for p in batch:
+            asker = self._askers.get(p.request.actor_id)
+            if asker is not None and asker.replied_at is None:
+                asker.replied_at = now
 
     def _serve(self) -> None:
         # OpenMP's thread count is per thread: a new thread would use every core again
         torch.set_num_threads(self._threads)
         while not self._stop.is_set():
             try:
-                first = self._queue.get(timeout=POLL_S)
-            except queue.Empty:
-                first = None
-            if first is not None:
-                self._infer(self._collect(first))
-            if time.monotonic() - self._period_start >= METRICS_PERIOD_S:
-                self.publish_metrics()
+                batch, opened = self._next_batch()
+                if batch:
+                    self._infer(batch, opened)
+                if time.monotonic() - self._period_start >= METRICS_PERIOD_S:
+                    self.publish_metrics()
+            except Exception:  # never leave the askers without a worker
+                log.exception("depth service worker: unexpected error (going on)")
+                time.sleep(POLL_S)
 
     # -- metrics ------------------------------------------------------------------------
 
@@ -245,25 +331,38 @@ class DepthService:
         with self._lock:
             s = self.stats
             elapsed = max(now - self._period_start, 1e-9)
+
+            def mean(xs: list[float]) -> float:
+                return float(np.mean(xs)) if xs else 0.0
+
+            def p95(xs: list[float]) -> float:
+                return float(np.percentile(xs, 95)) if xs else 0.0
+
             values: dict[str, Any] = {
                 "frames_per_s": (s.frames - self._frames_at_period) / elapsed,
                 "frames": s.frames, "batches": s.batches,
                 "mean_batch": s.frames / s.batches if s.batches else 0.0,
-                "queue_wait_ms_mean": float(np.mean(s.wait_ms)) if s.wait_ms else 0.0,
-                "queue_wait_ms_p95": float(np.percentile(s.wait_ms, 95)) if s.wait_ms else 0.0,
-                "model_ms_mean": float(np.mean(s.model_ms)) if s.model_ms else 0.0,
-                "model_ms_p95": float(np.percentile(s.model_ms, 95)) if s.model_ms else 0.0,
-                "rejected": s.rejected, "queue_depth": self._queue.qsize(),
-                "actors_active": sum(now - t <= ACTIVE_WINDOW_S for t in self._last_seen.values()),
+                "queue_wait_ms_mean": mean(s.wait_ms), "queue_wait_ms_p95": p95(s.wait_ms),
+                "batch_fill_ms_mean": mean(s.fill_ms), "batch_fill_ms_p95": p95(s.fill_ms),
+                "model_ms_mean": mean(s.model_ms), "model_ms_p95": p95(s.model_ms),
+                "model_busy_frac": min((s.model_s - self._model_s_at_period) / elapsed, 1.0),
+                "rejected": s.rejected, "queue_depth": len(self._pending),
+                "actors_active": sum(now - a.last_seen <= ACTIVE_WINDOW_S
+                                     for a in self._askers.values()),
                 "max_batch": self.max_batch, "device": str(self.laser.device),
             }
             for size, count in sorted(s.batch_sizes.items()):
                 key = _bucket(size)
                 values[key] = values.get(key, 0) + count
             values.update({f"rejected_{k}": v for k, v in s.reject_reasons.items()})
+            for ident in [i for i, a in self._askers.items()
+                          if a.replied_at is not None and now - a.last_seen > FORGET_S]:
+                del self._askers[ident]
             s.wait_ms.clear()
+            s.fill_ms.clear()
             s.model_ms.clear()
             self._period_start, self._frames_at_period = now, s.frames
+            self._model_s_at_period = s.model_s
         return values
 
     def publish_metrics(self) -> None:
@@ -278,24 +377,25 @@ class DepthService:
         open)."""
         try:
             self._queryable.undeclare()
-        except Exception:  # the session may already be closing
-            pass
+        except zenoh.ZError as exc:  # the session may already be closing
+            log.debug("depth/infer queryable: %s", exc)
         self._stop.set()
+        with self._ready:
+            self._ready.notify_all()
         self._worker.join(timeout=30.0)
-        while True:  # finalised unanswered: the askers' clients ask again (another service)
-            try:
-                self._queue.get_nowait().query.drop()
-            except queue.Empty:
-                break
+        with self._lock:  # finalised unanswered: the askers' clients ask again (another service)
+            left, self._pending = self._pending, []
+        for p in left:
+            p.query.drop()
         try:
             self.publish_metrics()
-        except Exception:  # a closing session: the last metrics are lost, nothing else
-            pass
+        except zenoh.ZError as exc:  # a closing session: the last metrics are lost
+            log.debug("last depth metrics not published: %s", exc)
         for thing in (self._token, self._metrics):
             try:
                 thing.undeclare()
-            except Exception:
-                pass
+            except zenoh.ZError as exc:
+                log.debug("undeclare: %s", exc)
 
 
 def run_depth_service(config_toml: str, handle_sigint: bool = False) -> None:
@@ -335,4 +435,4 @@ def run_depth_service(config_toml: str, handle_sigint: bool = False) -> None:
         session.close()
 
 
-__all__ = ["DepthService", "ServiceStats", "run_depth_service", "ACTIVE_WINDOW_S"]
+__all__ = ["ACTIVE_WINDOW_S", "DepthService", "ServiceStats", "run_depth_service"]

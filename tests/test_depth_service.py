@@ -27,7 +27,8 @@ from depth_service.train import evaluate_depth
 from protocol.camera import depth_to_ranges
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import (DepthRequest, Metrics, decode_depth_reply, decode_metrics)
+from protocol.messages import (DepthReply, DepthRequest, Metrics, decode_depth_reply,
+                               decode_depth_request, decode_metrics)
 from protocol.session import (AliveWatcher, open_session, query_one,
                               wait_for)
 
@@ -160,6 +161,122 @@ def test_bad_frames_are_rejected_counted_and_the_service_goes_on(served):
     assert service.stats.rejected == 5
 
 
+class NaNDepth(FrameDepth):
+    """FrameDepth, but a frame of brightness 13 gives NaN (a model that went wrong)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        disp = super().forward(x).clone()
+        bad = (x.mean(dim=(1, 2, 3)) * 255.0 - 13.0).abs() < 0.5
+        disp[bad] = float("nan")
+        return disp
+
+
+def test_a_model_output_that_is_not_valid_is_rejected_and_the_service_goes_on(router, sessions):
+    cfg = make_config(router, max_batch=8, max_wait_ms=5.0, timeout_s=5.0)
+    service = DepthService(cfg, sessions[0], NaNDepth())
+    try:
+        client = DepthServiceClient(sessions[1], cfg, actor_id=7)
+        with pytest.raises(DepthServiceError, match="no valid ranges"):
+            client.ranges(frame(13), None)
+        assert client.ranges(frame(60), None) == pytest.approx(expected_ranges(60, cfg), rel=1e-4)
+        assert service.stats.reject_reasons == {"bad_output": 1}
+    finally:
+        service.close()
+
+
+def test_no_wait_for_an_actor_that_went_quiet_or_is_slow(router, sessions):
+    """A batch waits only for actors expected soon: not for one that sent a frame and
+    went quiet (an episode reset, a dead actor), nor for one that takes longer than
+    max_wait_ms between frames. The old rule (wait for every actor seen in the last 2 s)
+    made every batch of the fast actor wait the full 400 ms here."""
+    cfg = make_config(router, max_batch=8, max_wait_ms=400.0, timeout_s=5.0)
+    service = DepthService(cfg, sessions[0], FrameDepth())
+    asker = sessions[1]
+    stop = threading.Event()
+    slow_client = DepthServiceClient(asker, cfg, actor_id=2)
+
+    def slow() -> None:  # a frame every 0.6 s: always predicted after the deadline
+        while not stop.wait(0.6):
+            slow_client.ranges(frame(20), None)
+
+    thread = threading.Thread(target=slow)
+    try:
+        thread.start()
+        assert wait_for(lambda: slow_client.replies >= 3, 10)  # its turnaround is known
+        DepthServiceClient(asker, cfg, actor_id=1).ranges(frame(10), None)  # then quiet
+        time.sleep(0.5)
+        fast = DepthServiceClient(asker, cfg, actor_id=3)
+        t0 = time.monotonic()
+        for v in range(20):
+            assert fast.ranges(frame(v), None) == pytest.approx(expected_ranges(v, cfg), rel=1e-4)
+        assert time.monotonic() - t0 < 1.5  # the old rule: >= 20 x 0.4 s
+    finally:
+        stop.set()
+        thread.join(5)
+        service.close()
+
+
+def test_actors_in_step_share_batches(router, sessions):
+    """Two actors that ask back to back: the batch waits for the second one (expected
+    within max_wait_ms), so nearly every forward pass holds both frames."""
+    cfg = make_config(router, max_batch=8, max_wait_ms=50.0, timeout_s=5.0)
+    model = FrameDepth()
+    service = DepthService(cfg, sessions[0], model)
+    start = threading.Barrier(2)
+    errors: list[BaseException] = []
+
+    def actor(i: int) -> None:
+        client = DepthServiceClient(sessions[1], cfg, actor_id=i)
+        start.wait()
+        try:
+            for v in range(30):
+                client.ranges(frame(v + i), None)
+        except BaseException as exc:  # reported in the main thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=actor, args=(i,)) for i in range(2)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert not errors
+        assert service.stats.frames == 60
+        assert model.batches.count(2) >= 20, model.batches
+    finally:
+        service.close()
+
+
+def test_the_client_takes_the_reply_without_waiting_for_the_final(router, sessions):
+    """A service that answers at once but finalises its queries late (as the depth
+    service does after a batch's last reply): the answer is used as it arrives."""
+    service_session, asker = sessions
+    cfg = make_config(router, timeout_s=5.0)
+    value = expected_ranges(50, cfg)
+    timers: list[threading.Timer] = []
+
+    def answer(query: zenoh.Query) -> None:
+        request = decode_depth_request(query.payload.to_bytes())
+        query.reply(KEYS.depth_infer, DepthReply(request.actor_id, request.frame_id,
+                                                 value).encode())
+        timer = threading.Timer(1.5, query.drop)
+        timer.start()
+        timers.append(timer)
+
+    queryable = service_session.declare_queryable(KEYS.depth_infer, answer)
+    try:
+        client = DepthServiceClient(asker, cfg, actor_id=4, retry_interval_s=0.1)
+        assert client.ranges(frame(50), None) == pytest.approx(value)
+        # the answered query's own round trip (asking again while the queryable was not
+        # known yet is not counted): well below the 1.5 s the final takes
+        assert client.stats()["round_trip_ms"] < 750.0, client.stats()
+        time.sleep(0.2)  # let the Zenoh callback append its timer
+    finally:
+        for t in timers:
+            t.join()
+        queryable.undeclare()
+
+
 def test_metrics_and_liveliness(served, sessions):
     service, _, asker, cfg = served
     got: list[dict] = []
@@ -173,8 +290,8 @@ def test_metrics_and_liveliness(served, sessions):
     assert wait_for(lambda: any(v["frames"] >= 2 and v["rejected"] >= 1 for v in got), 5)
     v = got[-1]
     for key in ("frames_per_s", "batches", "mean_batch", "queue_wait_ms_mean",
-                "queue_wait_ms_p95", "model_ms_mean", "queue_depth", "actors_active",
-                "rejected_malformed", "batch_1"):
+                "queue_wait_ms_p95", "batch_fill_ms_mean", "model_ms_mean", "model_busy_frac",
+                "queue_depth", "actors_active", "rejected_malformed", "batch_1"):
         assert key in v, key
     assert wait_for(lambda: watcher.members() == [("depth", 0)], 5)
     service.close()
