@@ -1,0 +1,88 @@
+"""Pick a run's best checkpoint on validation routes, never on the evaluation offices.
+
+    python bench/select_checkpoint.py CKPT_OR_DIR... [--runs 6] [--json FILE] [--export FILE.npz]
+
+Every checkpoint (``.pt`` files, or every ``ckpt-*.pt`` in the folders given) is driven
+with ``zenav eval --world rooms --runs N``: N routes of 6 destinations in new random
+office layouts (``actors.layouts.room_route``), the same N for every checkpoint. The
+score is the mean of finished destinations (ties: fewer collisions, then shorter time).
+SAC's deterministic policy moves a lot between checkpoints on unseen worlds, so picking
+on held-out validation routes is worth its few minutes. Prints a table and one JSON
+object; ``--export`` writes the winner as an exported policy (``.npz``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def checkpoints(paths: list[Path]) -> list[Path]:
+    found: list[Path] = []
+    for p in paths:
+        found += sorted(p.glob("ckpt-*.pt")) if p.is_dir() else [p]
+    if not found:
+        raise SystemExit(f"select_checkpoint: no checkpoints in {', '.join(map(str, paths))}")
+    return sorted(set(found), key=lambda p: p.name)
+
+
+def validate(ckpt: Path, runs: int, extra: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "val.json"
+        proc = subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "eval", "--policy", str(ckpt), "--world",
+             "rooms", "--runs", str(runs), "--json", str(out), *extra],
+            check=False, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"select_checkpoint: zenav eval failed on {ckpt}:\n"
+                             f"{proc.stdout[-1500:]}{proc.stderr[-1500:]}")
+        return json.loads(out.read_text())
+
+
+def score(report: dict) -> tuple[float, int, float]:
+    collisions = sum(r["outcome"].startswith("collision") for r in report["runs"])
+    return (report["finished_destinations_mean"], -collisions, -report["travel_time_s_mean"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("paths", nargs="+", type=Path, help="checkpoints or folders of them")
+    ap.add_argument("--runs", type=int, default=6, help="validation routes per checkpoint")
+    ap.add_argument("--json", metavar="FILE", help="also write the result here")
+    ap.add_argument("--export", metavar="FILE.npz", help="write the best as a policy file")
+    ap.add_argument("--eval-arg", action="append", default=[],
+                    help="extra argument for zenav eval (repeatable), e.g. --eval-arg=--depth")
+    args = ap.parse_args(argv)
+    rows = []
+    for ckpt in checkpoints(args.paths):
+        rep = validate(ckpt, args.runs, args.eval_arg)
+        rows.append({"checkpoint": str(ckpt), "updates": rep["policy_version"],
+                     "finished_destinations_mean": rep["finished_destinations_mean"],
+                     "all_finished_runs": rep["all_finished_runs"],
+                     "collisions": -score(rep)[1], "travel_time_s_mean": rep["travel_time_s_mean"],
+                     "score": score(rep)})
+        r = rows[-1]
+        print(f"{ckpt.name}: {r['finished_destinations_mean']:.2f} destinations, "
+              f"{r['all_finished_runs']}/{args.runs} all done, {r['collisions']} collisions",
+              file=sys.stderr, flush=True)
+    best = max(rows, key=lambda r: r["score"])
+    result = {"runs_per_checkpoint": args.runs, "checkpoints": rows, "best": best["checkpoint"],
+              "best_finished_destinations_mean": best["finished_destinations_mean"]}
+    if args.export:
+        from learner.checkpoint import policy_from_checkpoint
+        policy, _ = policy_from_checkpoint(best["checkpoint"])
+        policy.save(args.export)
+        result["exported"] = args.export
+    text = json.dumps(result, indent=2)
+    if args.json:
+        Path(args.json).write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
