@@ -18,15 +18,20 @@ def test_unknown_policy_names_the_shipped_ones():
         resolve_policy("no-such-policy")
 
 
-@pytest.mark.skipif("laser-env2" not in shipped_policies(), reason="no shipped laser-env2")
-def test_eval_on_a_shipped_policy(tmp_path):
+def eval_shipped(tmp_path, world: str, runs: int = 2) -> tuple[dict, bytes]:
+    """``zenav eval --policy laser-env2`` in a child process: (JSON report, plot bytes)."""
     out, plot = tmp_path / "eval.json", tmp_path / "eval.png"
     proc = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "eval", "--policy", "laser-env2", "--world",
-         "eval1", "--runs", "2", "--json", str(out), "--plot", str(plot)],
-        capture_output=True, text=True, timeout=300)
+         world, "--runs", str(runs), "--json", str(out), "--plot", str(plot)],
+        capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    report = json.loads(out.read_text())
+    return json.loads(out.read_text()), plot.read_bytes()
+
+
+@pytest.mark.skipif("laser-env2" not in shipped_policies(), reason="no shipped laser-env2")
+def test_eval_on_a_shipped_policy(tmp_path):
+    report, png = eval_shipped(tmp_path, "eval1")
     for key in ("runs", "finished_destinations_mean", "all_finished_runs",
                 "final_return_mean", "travel_time_s_mean", "travel_distance_m_mean"):
         assert key in report
@@ -39,7 +44,7 @@ def test_eval_on_a_shipped_policy(tmp_path):
             "collision", "time-out")
     # Return = 150 per destination + 500 x straight-line progress (+ -200 on a collision).
     assert report["final_return_mean"] <= 6 * 150 + 500 * 14
-    assert plot.stat().st_size > 10_000
+    assert len(png) > 10_000
 
 
 def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
@@ -76,14 +81,8 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
 @pytest.mark.skipif("laser-env2" not in shipped_policies(), reason="no shipped laser-env2")
 def test_eval_on_validation_routes(tmp_path):
     """``--world rooms``: new random layouts per run, reported like the offices."""
-    out, plot = tmp_path / "val.json", tmp_path / "val.png"
-    proc = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "eval", "--policy", "laser-env2", "--world",
-         "rooms", "--runs", "2", "--json", str(out), "--plot", str(plot)],
-        capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    report = json.loads(out.read_text())
+    report, png = eval_shipped(tmp_path, "rooms")
     assert report["world"] == "rooms" and report["n_runs"] == 2
     assert [r["seed"] for r in report["runs"]] == [0, 1]
     assert all(0.0 < r["travel_time_s"] <= 360.0 for r in report["runs"])
-    assert plot.read_bytes()[:4] == b"\x89PNG"
+    assert png[:4] == b"\x89PNG"
