@@ -10,7 +10,19 @@ Loop, top to bottom (:meth:`Actor.run`):
 3. publish the batch on ``transitions/<id>`` when it is full or ``actors.max_delay_s``
    old (reliable, blocking congestion control: a slow learner slows the actor, nothing
    is dropped), with a per-actor sequence number;
-4. at an episode end publish its stats on ``episodes/<id>`` and reset.
+4. the rate limiter (:meth:`Actor._throttle`): wait while this actor is out of credit;
+5. at an episode end publish its stats on ``episodes/<id>`` and reset.
+
+Rate limiting is credit based, from the learner's receipts (``metrics/learner-receipts``,
+every ~0.1 s): each one carries this actor's next step expected by the learner (what it
+has received) and its *credit*, the transitions it may send beyond that. The learner
+hands out at most its headroom (what it can still take before it owes more than
+``learner.max_behind`` updates) over all live actors together, each actor's credit
+capped at its 1/N share, so all that the actors send, in flight or not, never pushes
+the learner past ``max_behind`` however stale a receipt is (staleness only holds an
+actor back a little longer). Once held, an actor waits until it has credit for a chunk
+(half its share, at most a batch) again, so it sends full batches, not slivers. It also
+waits while more than ``actors.max_in_flight`` of its transitions are unconfirmed.
 
 The actor never resends: a batch published while no learner listens is gone, and the
 learner sees the gap in the sequence numbers. It logs when it loses and regains the
@@ -27,6 +39,7 @@ never come).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -38,12 +51,29 @@ import numpy as np
 
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import (NO_POLICY, DepthRequest, EpisodeStats, Metrics, ProtocolError,
-                               TransitionBatch, decode_metrics, decode_weights)
+from protocol.messages import (
+    NO_POLICY,
+    DepthRequest,
+    EpisodeStats,
+    Metrics,
+    ProtocolError,
+    TransitionBatch,
+    decode_metrics,
+    decode_weights,
+)
 from protocol.policy import ExportedPolicy, PolicyError
-from protocol.session import (ROUTER_WAIT_S, AliveWatcher, declare_alive,
-                              episodes_publisher, metrics_publisher, open_session, query_one,
-                              transitions_publisher)
+from protocol.session import (
+    RECEIPTS_COMPONENT,
+    ROUTER_WAIT_S,
+    AliveWatcher,
+    declare_alive,
+    episodes_publisher,
+    metrics_publisher,
+    open_session,
+    query_one,
+    stop_on_signals,
+    transitions_publisher,
+)
 
 log = logging.getLogger("zenav.actor")
 
@@ -68,7 +98,8 @@ class ActorStats:
     learner_alive: bool = False
     learner_losses: int = 0  # times the learner went away while this actor ran
     learner_incarnations: int = 0  # distinct learner incarnations seen
-    throttled_s: float = 0.0  # time spent waiting for the learner's receipts
+    throttled_s: float = 0.0  # time spent waiting for the learner's receipts (credit)
+    throttle_waits: int = 0  # times the rate limiter held this actor
     started: float = field(default_factory=time.monotonic)
 
     def values(self) -> dict[str, int | float | bool]:
@@ -157,15 +188,18 @@ class Actor:
             self._camera = camera_publisher(session, self.keys, actor_id)
         self._token = declare_alive(session, self.keys, "actor", actor_id)
         self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
-        self._learner_owed = 0  # updates the learner owes (metrics/learner)
-        self._acked = 0  # the learner's next expected step of ours (metrics/learner)
+        self._acked = 0  # the learner's next expected step of ours (its receipts)
         self._floor = 0  # our step count when the current learner came up: what was sent
         # before that is received or lost, never in flight to it
+        self._limit: int | None = 0  # step we may go up to (credit); None: no limit
+        self._chunk = 1  # a held actor resumes once it has credit for this many steps
+        self._holding = False  # the credit limit holds us (hysteresis)
+        self._receipt = threading.Event()  # set by each receipt: wakes the throttle
         self._incarnation: int | None = None  # of the learner whose receipts we hold
         self._any_version = False  # take the next weights whatever their version
         self._refetch = False  # ask weights/latest from the main loop
-        self._learner_metrics = session.declare_subscriber(self.keys.metrics("learner"),
-                                                           self._on_learner_metrics)
+        self._receipts_sub = session.declare_subscriber(self.keys.metrics(RECEIPTS_COMPONENT),
+                                                        self._on_receipts)
         self._watcher = AliveWatcher(session, self.keys, "learner",
                                      on_join=self._learner_joined,
                                      on_leave=self._learner_left)
@@ -213,7 +247,7 @@ class Actor:
             self._accept(payload)
         return payload is not None
 
-    def _on_learner_metrics(self, sample) -> None:  # Zenoh thread
+    def _on_receipts(self, sample) -> None:  # Zenoh thread
         try:
             values = decode_metrics(sample.payload.to_bytes()).values
         except ProtocolError:
@@ -221,8 +255,20 @@ class Actor:
         incarnation = values.get("incarnation")
         if isinstance(incarnation, int) and incarnation != self._incarnation:
             self._new_learner(incarnation)
-        self._acked = int(values.get(f"actor{self.id}_next_step", 0))
-        self._learner_owed = int(values.get("owed_updates", 0))
+        acked = int(values.get(f"actor{self.id}_next_step", 0))
+        self._acked = acked
+        headroom = values.get("headroom", -1)
+        if isinstance(headroom, int) and headroom >= 0:
+            # A learner count above ours is an earlier incarnation's stream: then what we
+            # sent is not counted, and the credit goes on top of all of it. No credit
+            # for us: the learner has not seen our liveliness token yet.
+            base = max(min(acked, self._first_step), self._floor)
+            self._limit = base + max(int(values.get(f"actor{self.id}_credit", 0)), 0)
+            cap = int(values.get("credit_cap", 1))
+            self._chunk = max(1, min(self._batch.capacity, cap // 2))
+        else:  # the learner sets no limit
+            self._limit = None
+        self._receipt.set()
 
     def _new_learner(self, incarnation: int) -> None:
         """A learner incarnation other than the one we knew: restart the receipt count
@@ -255,26 +301,50 @@ class Actor:
             time.sleep(0.05)
         return True
 
+    def _held(self) -> bool:
+        """True while the rate limiter holds this actor: it is out of credit (its steps,
+        sent or not, reached the limit of the newest receipt; once held, until it has
+        credit for ``_chunk`` steps again), or more than ``actors.max_in_flight`` of
+        its transitions are sent but unconfirmed."""
+        in_flight = self.cfg.actors.max_in_flight
+        if in_flight and self._first_step - self._acked_or_floor() > in_flight:
+            return True
+        limit = self._limit
+        if not self.cfg.learner.max_behind or limit is None:
+            self._holding = False
+            return False
+        ahead = limit - (self._first_step + self._batch.n)  # steps we may still take
+        self._holding = ahead < (self._chunk if self._holding else 1)
+        return self._holding
+
     def _throttle(self, stop: threading.Event) -> None:
-        """The rate limiter: wait while the learner owes more than ``learner.max_behind``
-        updates (it is behind the update-to-data ratio) or has not yet confirmed more
-        than ``actors.max_in_flight`` of this actor's transitions; never wait for a
-        learner that is gone (then the actor acts on). The learner itself always drains,
-        so delivery receipts stay prompt."""
-        limit, behind = self.cfg.actors.max_in_flight, self.cfg.learner.max_behind
-        if not (limit or behind):
+        """The rate limiter: wait while :meth:`_held`, woken by each receipt; never wait
+        for a learner that is gone (then the actor acts on). A partial batch still goes
+        out once ``actors.max_delay_s`` old, so the learner always gets what was done.
+        The learner itself always drains, so delivery receipts stay prompt."""
+        if not (self.cfg.actors.max_in_flight or self.cfg.learner.max_behind):
             return
         t0 = time.monotonic()
-        while (self.stats.learner_alive and not stop.is_set()
-               and ((limit and self._first_step - self._acked_or_floor() > limit)
-                    or (behind and self._learner_owed > behind))):
-            time.sleep(0.005)
-        self.stats.throttled_s += time.monotonic() - t0
+        waited = False
+        while True:
+            self._receipt.clear()
+            if not (self.stats.learner_alive and not stop.is_set() and self._held()):
+                break
+            waited = True
+            if (self._batch.n
+                    and time.monotonic() - self._batch.opened >= self.cfg.actors.max_delay_s):
+                self._flush()
+            self._receipt.wait(0.05)
+        if waited:
+            self.stats.throttle_waits += 1
+            self.stats.throttled_s += time.monotonic() - t0
 
     def _learner_joined(self, role, ident) -> None:  # Zenoh thread
         if not self.stats.learner_alive:
             log.info("actor %d: learner %s is up", self.id, ident)
             self._floor = self._first_step  # nothing sent so far is in flight to it
+            if self._limit is not None:  # a new learner: no credit before its receipts
+                self._limit = self._first_step
         self.stats.learner_alive = True
 
     def _learner_left(self, role, ident) -> None:  # Zenoh thread
@@ -283,6 +353,7 @@ class Actor:
             self.stats.learner_losses += 1
             log.warning("actor %d: lost the learner; acting on with policy version %d",
                         self.id, self.stats.policy_version)
+        self._receipt.set()  # a throttle waiting for it stops waiting
 
     def _swap_policy(self) -> None:
         with self._lock:
@@ -331,7 +402,7 @@ class Actor:
         while not done.wait(METRICS_PERIOD_S):
             try:
                 self.publish_metrics()
-            except Exception as exc:  # a closing session: the next period tries again
+            except Exception as exc:  # noqa: BLE001 (a closing session: the next period tries again)
                 log.debug("actor %d: metrics not published: %s", self.id, exc)
 
     def wait_for_learner(self, stop: threading.Event) -> bool:
@@ -416,14 +487,13 @@ class Actor:
                 obs = next_obs
 
     def close(self) -> None:
-        for thing in (self._watcher, self._weights_sub, self._learner_metrics, self._token,
+        for thing in (self._watcher, self._weights_sub, self._receipts_sub, self._token,
                       self._pub, self._camera,
                       self._episodes, self._metrics):
-            try:
+            # already gone with a dying session: nothing to release
+            with contextlib.suppress(Exception):
                 if thing is not None:
                     thing.undeclare()
-            except Exception:  # already gone with a dying session: nothing to release
-                pass
         self.env.close()
 
 
@@ -447,8 +517,10 @@ def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, (lambda *_: stop.set()) if handle_sigint else signal.SIG_IGN)
+    if not handle_sigint:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    stop_on_signals(stop, (signal.SIGTERM, signal.SIGINT) if handle_sigint
+                    else (signal.SIGTERM,))
     session = open_session(cfg, "actor", wait_s=ROUTER_WAIT_S)
     actor = None
     try:
@@ -462,4 +534,4 @@ def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
         session.close()
 
 
-__all__ = ["Actor", "ActorStats", "run_actor", "limit_threads"]
+__all__ = ["Actor", "ActorStats", "limit_threads", "run_actor"]

@@ -50,10 +50,11 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from protocol.config import load_config  # noqa: E402
-from protocol.keys import Keys  # noqa: E402
-from protocol.messages import ProtocolError, decode_metrics, decode_transitions  # noqa: E402
-from protocol.session import free_tcp_endpoint, open_session  # noqa: E402
+from protocol.config import load_config
+from protocol.keys import Keys
+from protocol.messages import ProtocolError, decode_metrics, decode_transitions
+from protocol.session import RECEIPTS_COMPONENT as RECEIPTS
+from protocol.session import free_tcp_endpoint, open_session
 
 STARTED = re.compile(r"zenav\.up: (\S+) started \(pid (\d+)\)")
 SOAK_SETTINGS = ["learner.checkpoint_every_s=20"]  # a learner kill loses at most 20 s
@@ -97,7 +98,7 @@ class Watch:
         except ProtocolError:
             kind, who = str(sample.key_expr).split("/")[2], None  # e.g. camera
         if kind == "metrics":
-            kind = f"metrics/{who if who in ('learner', 'depth') else 'actor'}"
+            kind = f"metrics/{who if who in ('learner', 'depth', RECEIPTS) else 'actor'}"
         rows = 0
         if kind == "transitions":
             try:
@@ -108,7 +109,7 @@ class Watch:
             self.bytes[kind] += len(payload)
             self.counts[kind] += 1
             self.transition_rows += rows
-        if not kind.startswith("metrics"):
+        if not kind.startswith("metrics") or who == RECEIPTS:
             return
         try:
             m = decode_metrics(payload)
@@ -190,8 +191,13 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
     from learner import make_agent
     from learner.ingest import Ingest
     from learner.replay import ReplayBuffer
-    from protocol.messages import (DepthReply, DepthRequest, Metrics, PolicyWeights,
-                                   TransitionBatch)
+    from protocol.messages import (
+        DepthReply,
+        DepthRequest,
+        Metrics,
+        PolicyWeights,
+        TransitionBatch,
+    )
     from protocol.spaces import ACT_DIM, obs_dim
 
     e, n = cfg.env, cfg.actors.batch_size

@@ -7,11 +7,17 @@ output goes to a file or CI log it prints one plain line every few seconds inste
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Self
 
 from rich.console import Console, Group
 from rich.live import Live
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 PLAIN_PERIOD_S = 5.0
@@ -44,6 +50,8 @@ class ProgressDisplay:
                 "lost": learner.get("transitions_lost", 0),
                 "rejected": learner.get("transitions_rejected", 0),
                 "weights": learner.get("weight_versions", 0),
+                "owed": learner.get("owed_updates", 0),
+                "owed_max": learner.get("owed_updates_max", 0),
                 "actors": len(t.actors)}
 
     def _table(self, f: dict[str, float]) -> Table:
@@ -54,6 +62,7 @@ class ProgressDisplay:
         table.add_row("goals", f"{f['goals']}", "collisions", f"{f['collisions']}")
         table.add_row("buffer", f"{f['buffer']:,}", "weights", f"{f['weights']}")
         table.add_row("lost", f"{f['lost']}", "rejected", f"{f['rejected']}")
+        table.add_row("owed updates", f"{f['owed']}", "owed max", f"{f['owed_max']}")
         return table
 
     def update(self) -> None:
@@ -72,7 +81,7 @@ class ProgressDisplay:
                 f"episodes {f['episodes']}  success {f['success']:.0%}  "
                 f"buffer {f['buffer']}  lost {f['lost']}", highlight=False)
 
-    def __enter__(self) -> "ProgressDisplay":
+    def __enter__(self) -> Self:
         if not self.quiet and self.console.is_terminal:
             self._live = Live(console=self.console, refresh_per_second=4, transient=False)
             self._live.__enter__()

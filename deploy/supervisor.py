@@ -19,8 +19,9 @@ import multiprocessing as mp
 import os
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Self
 
 log = logging.getLogger("zenav.up")
 
@@ -145,7 +146,7 @@ class Supervisor:
             child.process.close()
             child.process = None
 
-    def __enter__(self) -> "Supervisor":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from protocol.cli_args import add_config_arguments
 from deploy.progress import ProgressDisplay
 from deploy.supervisor import Supervisor
+from protocol.cli_args import add_config_arguments
 from protocol.config import RunConfig, load_config
 
 log = logging.getLogger("zenav.up")
@@ -140,7 +140,12 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
     """Run the whole system until ``steps`` env steps (or a signal); 0 on success."""
     from actors.process import limit_threads, run_actor
     from learner.process import run_learner
-    from protocol.session import free_tcp_endpoint, open_session, start_router
+    from protocol.session import (
+        free_tcp_endpoint,
+        open_session,
+        start_router,
+        stop_on_signals,
+    )
 
     run_dir = Path(cfg.run.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -150,8 +155,7 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
     toml = child.to_toml()
 
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set())
-                for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
     limit_threads(1)  # inherited by the spawned children
     router = start_router([endpoint], cfg)
     monitor = open_session(child, "launcher")
@@ -272,10 +276,9 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
     env_steps = totals.total("env_steps")
     updates = int(learner.get("updates", 0))
     with totals.lock:
-        per_actor = {str(i): {k: v[k] for k in ("env_steps", "transitions_sent",
-                                                "weights_received", "policy_version",
-                                                "env_steps_per_s")}
-                     for i, v in sorted(totals.actors.items())}
+        per_actor = {str(i): {k: v.get(k, 0) for k in (
+            "env_steps", "transitions_sent", "weights_received", "policy_version",
+            "env_steps_per_s", "throttled_s")} for i, v in sorted(totals.actors.items())}
     return {
         "run": cfg.run.name, "run_dir": str(run_dir), "obs": cfg.env.obs,
         "algo": cfg.learner.algo, "world": cfg.env.world, "actors": cfg.actors.count,
@@ -293,6 +296,13 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
         # of the running system, comparable across actor counts.
         "acting_env_steps_per_s": sum(a["env_steps_per_s"] for a in per_actor.values()),
         "learner_updates_per_s": float(learner.get("updates_per_s_mean", 0.0)),
+        # The rate limiter: the most and the mean updates the (last) learner owed, against
+        # learner.max_behind; the actors' time held by it.
+        "max_behind": cfg.learner.max_behind,
+        "owed_updates_max": int(learner.get("owed_updates_max", 0)),
+        "owed_updates_mean": round(float(learner.get("owed_updates_mean", 0.0)), 1),
+        "actors_throttled_s": round(sum(float(a["throttled_s"])
+                                        for a in per_actor.values()), 1),
         "actor_restarts": sum(c.restarts for c in sup.children
                               if c.name.startswith("actor-")),
         "learner_restarts": sum(c.restarts for c in sup.children if c.name == "learner"),

@@ -6,13 +6,21 @@ Loop, top to bottom (:meth:`Learner.run`):
    blocking congestion control holds the actors back): decode + validate, account per
    actor (sequence gaps = lost batches), insert into the replay buffer;
 2. do the updates owed by the update-to-data ratio:
-   ``updates <= utd_ratio * (transitions_added - warmup_steps)``; the owed count goes
-   out in the metrics, and actors pause while it exceeds ``learner.max_behind`` (the
-   rate limiter; the learner itself always drains, so nothing waits in the transport);
+   ``updates <= utd_ratio * (transitions_added - warmup_steps)``;
 3. every ``broadcast_every`` updates publish the policy on ``weights`` (versioned by the
    update count) and keep it for ``weights/latest`` queries (late joiners);
-4. every METRICS_PERIOD_S publish ``metrics/learner`` (also the actors' receipts); every
-   ``checkpoint_every_s`` checkpoint.
+4. every RECEIPTS_PERIOD_S (also between two updates of a turn) publish the small
+   ``metrics/learner-receipts``: per actor the next step expected (delivery receipts),
+   the owed updates, the *headroom* and the number of live actors; every
+   METRICS_PERIOD_S the full ``metrics/learner``; every ``checkpoint_every_s``
+   checkpoint.
+
+The rate limiter is credit based. The headroom is how many more transitions the
+learner can take before it owes more than ``learner.max_behind`` updates; an actor may
+run ahead of its own receipt by its share of it (headroom / live actors), so all that
+the actors have sent, in flight or not, keeps the owed count within ``max_behind``
+however stale a receipt is (staleness only costs throughput, never overshoot). The
+learner itself always drains, so nothing waits in the transport.
 
 A message that fails validation is counted (per actor and per reason), logged once in a
 while, and never reaches the replay buffer.
@@ -28,6 +36,7 @@ next batches show them as a sequence gap (``transitions_lost``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -42,23 +51,80 @@ import zenoh
 
 from learner import make_agent
 from learner.agent import Agent
-from learner.checkpoint import (checkpoint_path, latest_checkpoint, load_checkpoint,
-                                prune_checkpoints, save_checkpoint)
+from learner.checkpoint import (
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+)
 from learner.ingest import Ingest
 from learner.replay import ReplayBuffer, ReplayError
 from protocol.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import NO_POLICY, Metrics, PolicyWeights
-from protocol.session import (ROUTER_WAIT_S, AliveWatcher, declare_alive,
-                              metrics_publisher, weights_publisher)
+from protocol.session import (
+    RECEIPTS_COMPONENT,
+    ROUTER_WAIT_S,
+    AliveWatcher,
+    declare_alive,
+    metrics_publisher,
+    receipts_publisher,
+    weights_publisher,
+)
 from protocol.spaces import ACT_DIM, obs_dim
 
 log = logging.getLogger("zenav.learner")
 
-METRICS_PERIOD_S = 0.5  # also the actors' delivery receipts: keep it short
+METRICS_PERIOD_S = 0.5
+RECEIPTS_PERIOD_S = 0.1  # metrics/learner-receipts: the actors' credit; keep it short
+RECEIPTS = RECEIPTS_COMPONENT
 FIFO_CAPACITY = 8  # batches queued between Zenoh and the main loop: small, so a
 # learner that stops draining (rate limiter) holds the actors back quickly
 UPDATES_PER_TURN = 16  # updates between two drains of the FIFO (keeps ingest latency low)
+
+
+class CreditLedger:
+    """The rate limiter's credit: how many transitions each live actor may send beyond
+    what this learner has received from it (``next_step``), such that all of them
+    together, in flight or not, never exceed the learner's headroom.
+
+    A grant is kept per actor id as an absolute step (in the learner's ``next_step``
+    units); the credit is grant minus ``next_step``. Each allocation hands out what is
+    free (headroom minus the credit outstanding) in equal parts, each actor's credit
+    capped at ``cap`` (its 1/N share of the budget: an idle actor cannot hoard it all).
+    A grant falls back to ``next_step`` when the actor's stream restarted (its steps
+    count from 0 again) and is forgotten when the actor leaves."""
+
+    def __init__(self) -> None:
+        self.grants: dict[int, int] = {}
+        self._restarts: dict[int, int] = {}
+
+    def allocate(self, live: list[int], accounts: dict, headroom: int, cap: int
+                 ) -> dict[int, int]:
+        """Credit per live actor id after handing out what is free."""
+        for i in [i for i in self.grants if i not in live]:
+            del self.grants[i]
+            self._restarts.pop(i, None)
+        credit: dict[int, int] = {}
+        for i in live:
+            acct = accounts.get(i)
+            nxt, restarts = (acct.next_step, acct.restarts) if acct is not None else (0, 0)
+            grant = self.grants.get(i)
+            if grant is None or self._restarts.get(i) != restarts:
+                grant = nxt
+            self.grants[i], self._restarts[i] = max(grant, nxt), restarts
+            credit[i] = self.grants[i] - nxt
+        free = headroom - sum(credit.values())
+        if live and free > 0:
+            share = max(free // len(live), 1)
+            for i in live:
+                more = min(share, cap - credit[i], free)
+                if more > 0:
+                    self.grants[i] += more
+                    credit[i] += more
+                    free -= more
+        return credit
 
 
 class Learner:
@@ -76,11 +142,15 @@ class Learner:
         self.agent: Agent = make_agent(cfg, self.obs_dim, ACT_DIM)
         self.buffer = ReplayBuffer(lc.replay_capacity, self.obs_dim, ACT_DIM, seed=cfg.run.seed)
         self.ingest = Ingest(self.keys, self.buffer)
+        self.credit = CreditLedger()
         self.broadcasts = 0
         self.incarnation = time.time_ns() // 1000  # tells actors this is a new process
         self.resumed_from: str | None = None
         self.resumed_updates = 0
         self._first_update: tuple[float, int] | None = None  # (time, updates) of the first
+        self._last_receipts = 0.0  # time.monotonic() of the last receipts
+        self.owed_max = 0  # the most updates owed after a drain, since the first update
+        self._owed_sum, self._owed_samples = 0, 0  # owed at each receipt, for the mean
         self._last_policy: bytes | None = None
         self._policy_lock = threading.Lock()
         if resume:
@@ -90,6 +160,7 @@ class Learner:
                                                zenoh.handlers.FifoChannel(FIFO_CAPACITY))
         self._weights = weights_publisher(session, self.keys)
         self._metrics = metrics_publisher(session, self.keys, "learner")
+        self._receipts = receipts_publisher(session, self.keys, RECEIPTS)
         self._latest = session.declare_queryable(self.keys.weights_latest, self._on_latest)
         self._token = declare_alive(session, self.keys, "learner", 0)
         self._watcher = AliveWatcher(
@@ -149,6 +220,27 @@ class Learner:
         allowed = int(lc.utd_ratio * (self.buffer.total_added - lc.warmup_steps))
         return max(0, allowed - self.agent.updates)
 
+    def headroom(self) -> int:
+        """Transitions this learner can still take before it owes more than
+        ``learner.max_behind`` updates; -1 when there is no limit (``max_behind`` 0 or
+        ``utd_ratio`` 0). Before the first update: what is left of the warm-up plus
+        the whole budget."""
+        lc = self.cfg.learner
+        if lc.max_behind <= 0 or lc.utd_ratio <= 0:
+            return -1
+        start = max(lc.warmup_steps, lc.batch_size, 1)
+        if len(self.buffer) < start:
+            return start - len(self.buffer) + int(lc.max_behind / lc.utd_ratio)
+        limit = lc.warmup_steps + (lc.max_behind + self.agent.updates) / lc.utd_ratio
+        return max(0, int(limit) - self.buffer.total_added)
+
+    def credit_budget(self) -> int:
+        """The headroom of a learner that owes nothing: ``max_behind / utd_ratio``
+        (plus what is left of the warm-up); the actors' shares are capped at 1/N of it."""
+        lc = self.cfg.learner
+        start = max(lc.warmup_steps, lc.batch_size, 1)
+        return max(0, start - len(self.buffer)) + int(lc.max_behind / max(lc.utd_ratio, 1e-9))
+
     def update(self, n: int) -> None:
         lc = self.cfg.learner
         if self._first_update is None and n > 0:
@@ -157,6 +249,7 @@ class Learner:
             self.agent.update(self.buffer.sample_torch(lc.batch_size, self.agent.device))
             if self.agent.updates % lc.broadcast_every == 0:
                 self.broadcast()
+            self.maybe_publish_receipts()
 
     def broadcast(self) -> None:
         """Publish the current policy (version = update count) on ``weights``."""
@@ -175,7 +268,40 @@ class Learner:
         else:
             query.reply(self.keys.weights_latest, payload)
 
-    # -- metrics ------------------------------------------------------------------------
+    # -- receipts and metrics -----------------------------------------------------------
+
+    def receipts(self) -> dict[str, Any]:
+        """``metrics/learner-receipts``: what the actors' rate limiter needs, small enough
+        to go out every RECEIPTS_PERIOD_S (two figures per actor): per actor its next step
+        expected (``actor<i>_next_step``) and its credit (``actor<i>_credit``), the
+        credit cap, the owed updates and the headroom (-1: no limit)."""
+        owed = self.owed_updates()
+        if self._first_update is not None:
+            self._owed_sum += owed
+            self._owed_samples += 1
+        live = [i for _, i in self._watcher.members() if isinstance(i, int)]
+        headroom = self.headroom()
+        values: dict[str, Any] = {
+            "incarnation": self.incarnation, "updates": self.agent.updates,
+            "owed_updates": owed, "headroom": headroom, "actors_alive": len(live)}
+        values.update({f"actor{i}_next_step": a.next_step
+                       for i, a in self.ingest.accounts.items()})
+        if headroom >= 0:
+            cap = max(1, self.credit_budget() // max(len(live), 1))
+            credit = self.credit.allocate(live, self.ingest.accounts, headroom, cap)
+            values["credit_cap"] = cap
+            values.update({f"actor{i}_credit": c for i, c in credit.items()})
+        return values
+
+    def publish_receipts(self) -> None:
+        self._last_receipts = time.monotonic()
+        self._receipts.put(Metrics(RECEIPTS, self.receipts()).encode())
+
+    def maybe_publish_receipts(self) -> None:
+        """Receipts if RECEIPTS_PERIOD_S has passed since the last ones."""
+        if time.monotonic() - self._last_receipts >= RECEIPTS_PERIOD_S:
+            self.publish_receipts()
+
 
     def metrics(self, updates_per_s: float, final: bool = False) -> dict[str, Any]:
         values: dict[str, Any] = {
@@ -184,7 +310,9 @@ class Learner:
             "weight_version": self.agent.updates if self.broadcasts else NO_POLICY,
             "policy_lag_updates": self.ingest.take_policy_lag(),
             "updates_per_s_mean": self._mean_update_rate(),
-            "owed_updates": self.owed_updates(),
+            "owed_updates": self.owed_updates(), "owed_updates_max": self.owed_max,
+            "owed_updates_mean": self._owed_sum / max(self._owed_samples, 1),
+            "headroom": self.headroom(),
             "actors_alive": len(self._watcher.members()), "final": final,
             "incarnation": self.incarnation, "pid": os.getpid(),
             "resumed_updates": self.resumed_updates,
@@ -212,10 +340,13 @@ class Learner:
         while not stop.is_set():
             took = self.drain()
             owed = self.owed_updates()
+            if self._first_update is not None:
+                self.owed_max = max(self.owed_max, owed)
             if owed:
                 self.update(min(owed, UPDATES_PER_TURN))
             elif not took:
                 time.sleep(0.001)
+            self.maybe_publish_receipts()
             now = time.monotonic()
             if now - last_metrics >= METRICS_PERIOD_S:
                 rate = (self.agent.updates - updates_at_metrics) / (now - last_metrics)
@@ -242,6 +373,7 @@ class Learner:
         final = self.metrics(0.0, final=True)
         final["updates_per_s_mean"] = rate
         final["checkpoint"] = path.name
+        self.publish_receipts()
         self.publish_metrics(final)
         (self.run_dir / "learner.json").write_text(json.dumps(
             {**final, "resumed_from": self.resumed_from},
@@ -250,23 +382,23 @@ class Learner:
 
     def close(self) -> None:
         for thing in (self._watcher, self._sub, self._latest, self._token, self._weights,
-                      self._metrics):
-            try:
+                      self._metrics, self._receipts):
+            with contextlib.suppress(Exception):  # the session may already be closing
                 thing.undeclare()
-            except Exception:  # the session may already be closing
-                pass
 
 
 def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False) -> None:
     """Spawn target: run the learner until SIGTERM (and Ctrl-C when standalone)."""
     from protocol.config import config_from_toml
-    from protocol.session import open_session
+    from protocol.session import open_session, stop_on_signals
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, (lambda *_: stop.set()) if handle_sigint else signal.SIG_IGN)
+    if not handle_sigint:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    stop_on_signals(stop, (signal.SIGTERM, signal.SIGINT) if handle_sigint
+                    else (signal.SIGTERM,))
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     session = open_session(cfg, "learner", wait_s=ROUTER_WAIT_S)
     learner = None

@@ -31,8 +31,10 @@ Quality of service per key kind (see MESSAGES.md): transitions and episodes are
 reliable with BLOCK congestion control (a full queue slows the actor, nothing is lost);
 weights are reliable with DROP at DATA_HIGH priority (a slow actor must not stall the
 learner's broadcast, a newer version always follows and ``weights/latest`` answers);
-metrics are reliable, DROP, DATA_LOW. Express (no batching) is off everywhere: batching
-is what gives the throughput.
+metrics are reliable, DROP, DATA_LOW; the learner's receipts (``metrics/learner-receipts``,
+the actors' rate-limiter credit, small and frequent) are reliable, DROP, INTERACTIVE_LOW
+and express, so a queue of transitions or weights never delays them. Express (no
+batching) is off everywhere else: batching is what gives the throughput.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import logging
+import signal
 import socket
 import threading
 import time
@@ -63,12 +66,17 @@ sets one."""
 ROUTER_WAIT_S = 60.0
 """How long a standalone role waits for its router to answer before it gives up."""
 
+RECEIPTS_COMPONENT = "learner-receipts"
+"""Metrics component (key ``metrics/learner-receipts``) of the learner's delivery
+receipts and rate-limiter credit, published every ~0.1 s and read by every actor."""
+
 ENCODING = "application/msgpack"
 """Zenoh encoding stamped on every zenav publication."""
 
-def _qos(congestion: zenoh.CongestionControl, priority: zenoh.Priority) -> dict[str, Any]:
-    return dict(reliability=zenoh.Reliability.RELIABLE, express=False,
-                congestion_control=congestion, priority=priority)
+def _qos(congestion: zenoh.CongestionControl, priority: zenoh.Priority,
+         express: bool = False) -> dict[str, Any]:
+    return {"reliability": zenoh.Reliability.RELIABLE, "express": express,
+            "congestion_control": congestion, "priority": priority}
 
 
 QOS: dict[str, dict[str, Any]] = {
@@ -76,6 +84,8 @@ QOS: dict[str, dict[str, Any]] = {
     "episodes": _qos(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA),
     "weights": _qos(zenoh.CongestionControl.DROP, zenoh.Priority.DATA_HIGH),
     "metrics": _qos(zenoh.CongestionControl.DROP, zenoh.Priority.DATA_LOW),
+    "receipts": _qos(zenoh.CongestionControl.DROP, zenoh.Priority.INTERACTIVE_LOW,
+                     express=True),
 }
 """Publisher settings (keyword arguments of ``Session.declare_publisher``) per key kind."""
 
@@ -100,6 +110,25 @@ def _is_loopback(endpoint: str) -> bool:
         return False
 
 
+def _ignore_signal(signum: int, frame: Any) -> None:
+    """A Python-level no-op (unlike SIG_IGN, a signal already pending runs it quietly)."""
+
+
+def stop_on_signals(stop: threading.Event, signals: tuple[int, ...]) -> dict[int, Any]:
+    """Set ``stop`` on the first of ``signals``; returns the previous handlers.
+
+    The handler swaps in a no-op handler for these signals *before* it sets ``stop``: a
+    second signal arriving while ``Event.set`` holds its lock would otherwise run the
+    handler again on the same thread and deadlock on that lock (a double SIGTERM, e.g.
+    systemd's plus a launcher's, hung ``zenav up`` that way)."""
+    def handler(signum: int, frame: Any) -> None:
+        for s in signals:
+            signal.signal(s, _ignore_signal)
+        stop.set()
+
+    return {s: signal.signal(s, handler) for s in signals}
+
+
 def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
                  listen: list[str] | None = None) -> zenoh.Config:
     """The Zenoh configuration of one process of ``role`` (``router``, ``learner``,
@@ -118,7 +147,7 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     if z.config_file:
         try:
             conf = zenoh.Config.from_file(z.config_file)
-        except Exception as exc:  # ZError: missing file or invalid JSON5
+        except Exception as exc:  # noqa: BLE001 (ZError: missing file or invalid JSON5)
             raise ValueError(f"zenoh.config_file {z.config_file!r}: {exc}") from None
     else:
         conf = zenoh.Config()
@@ -213,6 +242,13 @@ def metrics_publisher(session: zenoh.Session, keys: Keys, component: str
                       ) -> zenoh.Publisher:
     """Reliable, dropping, low-priority publisher of ``component``'s Metrics."""
     return declare_publisher(session, keys.metrics(component), "metrics")
+
+
+def receipts_publisher(session: zenoh.Session, keys: Keys, component: str
+                       ) -> zenoh.Publisher:
+    """Reliable, dropping, express, interactive-priority publisher of the learner's
+    delivery receipts (Metrics of ``component`` on ``metrics/<component>``)."""
+    return declare_publisher(session, keys.metrics(component), "receipts")
 
 
 def wait_for(condition: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:

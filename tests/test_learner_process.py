@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from types import SimpleNamespace
 
 import msgpack
 import numpy as np
@@ -14,13 +15,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from learner.ingest import Ingest
-from learner.process import Learner
+from learner.process import CreditLedger, Learner
 from learner.replay import ReplayBuffer
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import TransitionBatch, decode_weights
+from protocol.messages import TransitionBatch, decode_metrics, decode_weights
 from protocol.policy import ExportedPolicy
-from protocol.session import (open_session, query_one, transitions_publisher, wait_for)
+from protocol.session import (
+    RECEIPTS_COMPONENT,
+    declare_alive,
+    open_session,
+    query_one,
+    transitions_publisher,
+    wait_for,
+)
 
 RUN = "learnertest"
 KEYS = Keys(RUN)
@@ -162,3 +170,99 @@ def test_restart_resumes_from_checkpoint(endpoint, tmp_path):
         second.close()
     finally:
         session.close()
+
+
+# -- the rate limiter's credit -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("receipt_delay,batch_delay", [(5, 10), (25, 40)])
+def test_credit_keeps_owed_updates_within_max_behind_despite_stale_receipts(
+        receipt_delay, batch_delay):
+    """A model of the protocol: 4 actors of random speed, batches and receipts that
+    arrive late (in order), a learner slower than the actors. The actors step only up to
+    their receipt's ``next_step + credit``; the learner never owes more than
+    ``max_behind`` updates however late the receipts and batches, and while the budget
+    outlasts a round trip (200 / 3 ticks against at most 5 + 10) it is kept busy."""
+    rng = np.random.default_rng(0)
+    max_behind, n_actors, rate = 200, 4, 3  # rate: the learner's updates per tick
+    ledger = CreditLedger()
+    accounts: dict[int, SimpleNamespace] = {}
+    steps, limit = [0] * n_actors, [0] * n_actors
+    batches: list[tuple[int, int, int, int]] = []  # (arrival tick, actor, first step, n)
+    last_arrival = [0] * n_actors
+    receipts: list[tuple[int, dict[int, int]]] = []
+    last_receipt = 0
+    total = updates = worst = busy = 0
+    for t in range(6000):
+        for b in [b for b in batches if b[0] <= t]:
+            batches.remove(b)
+            acct = accounts.setdefault(b[1], SimpleNamespace(next_step=0, restarts=0))
+            acct.next_step = b[2] + b[3]
+            total += b[3]
+        owed = max(0, total - updates)
+        worst = max(worst, owed)
+        busy += owed >= rate
+        updates += min(owed, rate)
+        if t % 5 == 0:
+            headroom = max(0, max_behind + updates - total)
+            credit = ledger.allocate(list(range(n_actors)), accounts, headroom,
+                                     max_behind // n_actors)
+            last_receipt = max(last_receipt, t + int(rng.integers(1, receipt_delay + 1)))
+            receipts.append((last_receipt, {
+                i: (accounts[i].next_step if i in accounts else 0) + c
+                for i, c in credit.items()}))
+        for r in [r for r in receipts if r[0] <= t]:
+            receipts.remove(r)
+            for i, lim in r[1].items():
+                limit[i] = lim
+        for i in range(n_actors):
+            k = min(int(rng.integers(0, 8)), limit[i] - steps[i])
+            if k > 0:
+                last_arrival[i] = max(last_arrival[i], t + int(rng.integers(1, batch_delay + 1)))
+                batches.append((last_arrival[i], i, steps[i], k))
+                steps[i] += k
+    assert worst <= max_behind
+    assert min(steps) > 0.15 * updates, "an actor starved"
+    if receipt_delay + batch_delay < max_behind / rate:
+        assert busy > 0.95 * 6000, "the learner starved"
+
+
+def test_credit_ledger_caps_rebases_restarts_and_forgets_leavers():
+    ledger = CreditLedger()
+    accts = {0: SimpleNamespace(next_step=100, restarts=0),
+             1: SimpleNamespace(next_step=50, restarts=0)}
+    # Free headroom is shared, each share capped.
+    assert ledger.allocate([0, 1], accts, headroom=1000, cap=60) == {0: 60, 1: 60}
+    # Nothing more while the headroom is spoken for; what is received frees it again.
+    assert ledger.allocate([0, 1], accts, headroom=120, cap=60) == {0: 60, 1: 60}
+    accts[0].next_step = 130  # 30 of actor 0's arrived: headroom down by 30 too
+    assert ledger.allocate([0, 1], accts, headroom=90, cap=60) == {0: 30, 1: 60}
+    assert ledger.allocate([0, 1], accts, headroom=200, cap=60) == {0: 60, 1: 60}
+    # Actor 1 restarted its stream (steps from 0): its grant starts again from there.
+    accts[1] = SimpleNamespace(next_step=64, restarts=1)
+    assert ledger.allocate([0, 1], accts, headroom=60, cap=60) == {0: 60, 1: 0}
+    # Actor 0 left: its grant is forgotten; actor 2, unknown so far, gets a share.
+    assert ledger.allocate([1, 2], accts, headroom=200, cap=60) == {1: 60, 2: 60}
+    assert 0 not in ledger.grants
+    # A stream seen beyond its grant (a restarted learner's gap): credit from there.
+    accts[2] = SimpleNamespace(next_step=5000, restarts=0)
+    assert ledger.allocate([1, 2], accts, headroom=60, cap=60) == {1: 60, 2: 0}
+
+
+def test_receipts_carry_each_live_actors_credit(running, endpoint):
+    learner, actor, *_ = running
+    got: list[dict] = []
+    sub = actor.declare_subscriber(KEYS.metrics(RECEIPTS_COMPONENT),
+                                   lambda s: got.append(decode_metrics(s.payload.to_bytes()).values))
+    token = declare_alive(actor, KEYS, "actor", 7)
+    try:
+        wait_until(lambda: got and "actor7_credit" in got[-1])
+        values = got[-1]
+        cfg = learner.cfg.learner
+        budget = cfg.warmup_steps + cfg.max_behind / cfg.utd_ratio
+        assert values["actors_alive"] == 1 and values["headroom"] == budget
+        assert values["actor7_credit"] == values["credit_cap"] == budget
+        assert values["incarnation"] == learner.incarnation
+    finally:
+        token.undeclare()
+        sub.undeclare()

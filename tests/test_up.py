@@ -58,6 +58,10 @@ def test_up_trains_and_loses_nothing(tmp_path):
     assert summary["transitions_lost"] == 0 and summary["sequence_gaps"] == 0
     assert summary["transitions_rejected"] == 0
     assert summary["updates"] > 0
+    # The rate limiter's credit: the learner never owed more than learner.max_behind.
+    assert summary["max_behind"] == 50
+    assert 0 < summary["owed_updates_max"] <= 50, summary
+    assert summary["owed_updates_mean"] <= summary["owed_updates_max"]
     assert summary["weight_versions"] >= 2
     for actor in summary["per_actor"].values():
         assert actor["weights_received"] >= 2
