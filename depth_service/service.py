@@ -18,10 +18,11 @@ It serves the queryable ``zenav/<run>/depth/infer`` (query ``depth_request``, re
    latest eight, so that jitter does not cut the wait short) and, while the batch is
    not full, waits for the actors in flight whose next frame is predicted before
    ``depth.max_wait_ms`` from when the batch opened (a waited-for frame shares the
-   batch's fixed cost instead of paying a forward pass of its own). It never waits for
-   an actor predicted later (one that steps its simulation for longer), nor for one
-   that missed its prediction by ``max_wait_ms`` (an episode reset, a stall, a dead
-   actor), nor past the deadline. A batch holds at most ``depth.max_batch`` frames.
+   batch's fixed cost instead of paying a forward pass of its own). It never waits past
+   that deadline, nor for an actor predicted later (one that steps its simulation for
+   longer), nor again for one a batch already waited for in vain (an episode reset, a
+   stall, a dead actor) until it sends. A batch holds at most ``depth.max_batch``
+   frames.
 3. one forward pass (:class:`~depth_service.pseudo_laser.PseudoLaser`, in
    ``torch.inference_mode``, on ``depth.device``) for the whole batch (frames copied
    into one reused input buffer); each query gets its own ranges and disparity row,
@@ -87,6 +88,7 @@ class _Asker:
 
     last_seen: float  # its latest frame's arrival
     replied_at: float | None = None  # its latest answer went out; None: a frame is pending
+    missed: bool = False  # a batch waited for its next frame in vain: not waited for again
     samples: deque = field(default_factory=lambda: deque(maxlen=TURNAROUND_SAMPLES))
     turnaround_s: float = 0.0  # reply -> next frame, low quartile of the samples (0: none)
 
@@ -94,7 +96,7 @@ class _Asker:
         if self.replied_at is not None:  # its answer -> this frame
             self.samples.append(now - self.replied_at)
             self.turnaround_s = sorted(self.samples)[(len(self.samples) - 1) // 4]
-        self.last_seen, self.replied_at = now, None
+        self.last_seen, self.replied_at, self.missed = now, None, False
 
 
 def _bucket(size: int) -> str:
@@ -216,22 +218,14 @@ class DepthService:
 
     # -- batching (worker thread) -------------------------------------------------------
 
-    def _coming(self, now: float, deadline: float) -> tuple[int, float]:
+    def _coming(self, deadline: float) -> list[_Asker]:
         """Actors in flight (answered, next frame not here yet) whose next frame is
-        predicted before ``deadline`` (the reply time plus the low quartile of the actor's
-        latest turnarounds, so that jitter does not stop the wait; 0 while not known
-        yet), and when the first of them stops being expected: an actor that missed its
-        prediction by ``max_wait`` is away (an episode reset, a stall, gone) and is not
-        waited for until it sends again. Called with the lock held."""
-        coming, until = 0, deadline
-        for a in self._askers.values():
-            if a.replied_at is None:
-                continue
-            predicted = a.replied_at + a.turnaround_s
-            if predicted <= deadline and now <= predicted + self.max_wait_s:
-                coming += 1
-                until = min(until, predicted + self.max_wait_s)
-        return coming, until
+        predicted before ``deadline``: the reply time plus the low quartile of the actor's
+        latest turnarounds (so that jitter does not cut the wait short; 0 while not known
+        yet). An actor a batch already waited for in vain (an episode reset, a stall, a
+        dead actor) is not waited for again until it sends. Called with the lock held."""
+        return [a for a in self._askers.values() if a.replied_at is not None
+                and not a.missed and a.replied_at + a.turnaround_s <= deadline]
 
     def _next_batch(self) -> tuple[list[_Pending], float]:
         """The next batch (empty after an idle ``POLL_S`` or on stop) and when it opened."""
@@ -246,13 +240,17 @@ class DepthService:
             # queued during the last forward pass must not close the batch before the
             # others, who just got their replies, can send their next frames
             deadline = opened + self.max_wait_s
-            while len(self._pending) < self.max_batch and now < deadline:
-                coming, until = self._coming(now, deadline)
-                want = min(len(self._pending) + coming, self.max_batch)
-                if want <= len(self._pending) or self._stop.is_set():
+            while len(self._pending) < self.max_batch and not self._stop.is_set():
+                coming = self._coming(deadline)
+                want = min(len(self._pending) + len(coming), self.max_batch)
+                if want <= len(self._pending):
+                    break
+                if now >= deadline:  # waited in vain for these: not again until they send
+                    for a in coming:
+                        a.missed = True
                     break
                 self._wake_at = want
-                self._ready.wait(max(until - now, 0.0) + 1e-4)
+                self._ready.wait(deadline - now)
                 now = time.monotonic()
             self._wake_at = 1
             batch = self._pending[:self.max_batch]
@@ -297,8 +295,15 @@ class DepthService:
             s.fill_ms.append(1000.0 * (start - opened))
             s.wait_ms.extend(1000.0 * (start - p.arrived) for p in batch)
             self._answered(batch, time.monotonic())
+        # every answer first, then the finals: an actor needs only its answer (its
+        # client takes it as it arrives), so none waits for the others' finals
         for p, reply in zip(batch, replies):
-            self._finish(p.query, reply)
+            try:
+                p.query.reply(self.keys.depth_infer, reply.encode())
+            except zenoh.ZError as exc:  # the asker gave up or the session is closing
+                log.debug("could not answer a depth query: %s", exc)
+        for p in batch:
+            p.query.drop()
 
     def _answered(self, batch: list[_Pending], now: float) -> None:
         """Note that these actors' answers go out now (before they do: an actor's next
