@@ -9,9 +9,11 @@
 #   OUT=somewhere bash bench/reproduce.sh [--quick]   # results folder (default results/)
 #   SHIP=1 bash bench/reproduce.sh     # also copy the trained policies to actors/policies/
 #
-# Env-2 policies train with env.random_layouts=0.75 (three episodes in four in a random
-# office-like layout, see actors/layouts.py): without it a policy learns Env-2 and drives
-# into the first desk of the office scenarios. Env-1 policies train as in the paper.
+# The Env-2 policies and laser-env1 train with env.random_layouts=0.75 (three episodes in
+# four in a random office-like layout, actors/layouts.py): without it a policy learns its
+# training world and drives into the first desk of the office scenarios
+# (laser-env1-paper and camera-env1 train as in the paper, for comparison). Each is then
+# evaluated on both offices and on validation routes in new layouts (--world rooms).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -23,19 +25,22 @@ PY=${PY:-python}
 mkdir -p "$OUT"
 
 if (( QUICK )); then
-  ENV2_STEPS=1500 ENV1_STEPS=1500 RUNS=1 FRAMES=20 BENCH=0
+  SCALE=0 RUNS=1 VAL_RUNS=1 FRAMES=20 BENCH=0
 else
-  ENV2_STEPS=150000 ENV1_STEPS=60000 RUNS=5 FRAMES=400 BENCH=1
+  SCALE=1 RUNS=5 VAL_RUNS=6 FRAMES=400 BENCH=1
 fi
+steps() { if (( SCALE )); then echo "$1"; else echo 1500; fi; }
 RANDOM_LAYOUTS="--set env.random_layouts=0.75"
 
-# name | world | obs | algo | steps | extra zenav up arguments
+# name | world | obs | algo | env steps | extra zenav up arguments. The steps are those of
+# the shipped policies (camera-env2 was stopped at 113,850 steps by the time budget).
 POLICIES=(
-  "laser-env2|env2|laser|sac|$ENV2_STEPS|$RANDOM_LAYOUTS"
-  "camera-env2|env2|camera|sac|$ENV2_STEPS|$RANDOM_LAYOUTS"
-  "laser-env2-ddpg|env2|laser|ddpg|$ENV2_STEPS|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
-  "laser-env1|env1|laser|sac|$ENV1_STEPS|"
-  "camera-env1|env1|camera|sac|$ENV1_STEPS|"
+  "laser-env2|env2|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS"
+  "camera-env2|env2|camera|sac|$(steps 113850)|$RANDOM_LAYOUTS"
+  "laser-env2-ddpg|env2|laser|ddpg|$(steps 100000)|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
+  "laser-env1|env1|laser|sac|$(steps 60000)|$RANDOM_LAYOUTS"
+  "laser-env1-paper|env1|laser|sac|$(steps 60000)|"
+  "camera-env1|env1|camera|sac|$(steps 30000)|"
 )
 
 for spec in "${POLICIES[@]}"; do
@@ -49,8 +54,10 @@ for spec in "${POLICIES[@]}"; do
     --set "run.name=$name" --run-dir "$run" --quiet
   echo "$cmd" > "$run/command.txt"
   $ZENAV plot "$run" --out "$run/curve.png"
-  for scenario in eval1 eval2; do
-    $ZENAV eval --policy "$run/policy.npz" --obs "$obs" --world "$scenario" --runs "$RUNS" \
+  for scenario in eval1 eval2 rooms; do
+    runs=$RUNS
+    [[ $scenario == rooms ]] && runs=$VAL_RUNS
+    $ZENAV eval --policy "$run/policy.npz" --obs "$obs" --world "$scenario" --runs "$runs" \
       --json "$run/eval-$scenario.json" --plot "$run/eval-$scenario.png"
   done
   if [[ "${SHIP:-0}" == 1 ]]; then

@@ -3,7 +3,8 @@
     python bench/results_table.py results/          # markdown on stdout
     python bench/results_table.py results/ --json   # the same figures as one JSON object
 
-Reads ``<folder>/<policy>/{summary.json,eval-eval1.json,eval-eval2.json,command.txt}``
+Reads ``<folder>/<policy>/{summary.json,eval-eval1.json,eval-eval2.json,eval-rooms.json,
+command.txt}``
 for each trained policy, ``<folder>/depth-eval.json`` and ``<folder>/bench-*.json``
 (each the output of a benchmark; its last JSON object is used). Missing pieces are
 shown as "-", so a partial run still gives a table.
@@ -31,7 +32,8 @@ PAPER = {
 }
 PAPER_MIN_PER_10K = 45.0
 # Shipped policies first, in the paper's order; other run folders follow by name.
-ORDER = ["laser-env1", "camera-env1", "laser-env2", "camera-env2", "laser-env2-ddpg"]
+ORDER = ["laser-env1", "laser-env1-paper", "camera-env1", "laser-env2", "camera-env2",
+         "laser-env2-ddpg"]
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -75,6 +77,7 @@ def collect(folder: Path) -> dict[str, Any]:
         out["policies"][run.name] = {
             "label": _label(run, summary), "summary": summary,
             "eval1": _load(run / "eval-eval1.json"), "eval2": _load(run / "eval-eval2.json"),
+            "rooms": _load(run / "eval-rooms.json"),
             "command": (run / "command.txt").read_text().strip()
             if (run / "command.txt").exists() else None}
     out["depth"] = _load(folder / "depth-eval.json")
@@ -94,6 +97,21 @@ def scenario_table(data: dict[str, Any], scenario: str) -> str:
         rows.append(f"| zenav `{name}`: {entry['label']} | {ev['finished_destinations_mean']:.1f} "
                     f"| {ev['all_finished_runs']} / {ev['n_runs']} | {ev['final_return_mean']:,.2f} "
                     f"| {ev['travel_time_s_mean']:.1f} | {ev['travel_distance_m_mean']:.2f} |")
+    return "\n".join(rows)
+
+
+def validation_table(data: dict[str, Any]) -> str:
+    rows = ["| policy | finished destinations (mean) | runs with all 6 | collisions | time-outs |",
+            "|---|---|---|---|---|"]
+    for name, entry in data["policies"].items():
+        ev = entry.get("rooms")
+        if ev is None:
+            continue
+        outcomes = [r["outcome"] for r in ev["runs"]]
+        rows.append(f"| `{name}` | {ev['finished_destinations_mean']:.2f} | "
+                    f"{ev['all_finished_runs']} / {ev['n_runs']} | "
+                    f"{sum(o.startswith('collision') for o in outcomes)} | "
+                    f"{sum(o.startswith('time-out') for o in outcomes)} |")
     return "\n".join(rows)
 
 
@@ -146,6 +164,8 @@ def markdown(data: dict[str, Any]) -> str:
     return "\n\n".join([
         "### Scenario 1 (eval1)", scenario_table(data, "eval1"),
         "### Scenario 2 (eval2)", scenario_table(data, "eval2"),
+        ("### Validation: routes of 6 destinations in new random office layouts "
+        "(`zenav eval --world rooms`)"), validation_table(data),
         "### Camera against laser (Env-2 policies)", camera_vs_laser(data),
         "### Training", training_table(data),
         "### Depth network on the evaluation worlds", depth_table(data),
