@@ -47,6 +47,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -140,7 +141,14 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     config file), listen endpoints (``listen``, else for the router ``zenoh.listen``, the
     config file's or :data:`DEFAULT_ROUTER_ENDPOINT`; for a peer loopback when it only
     connects to this host), multicast scouting (``zenoh.multicast_scouting``, off by
-    default) and, for clients and peers, :data:`CONNECT_RETRY` unless the file has one.
+    default), Zenoh shared memory off unless the file mentions ``shared_memory`` and,
+    for clients and peers, :data:`CONNECT_RETRY` unless the file has one.
+
+    Shared memory is off because zenoh 1.10's transport optimisation puts every payload
+    over 3 KB between processes of one host through a 16 MiB ``/dev/shm`` pool per
+    publishing process, and the router and the subscribers keep each such pool mapped
+    after its process is gone: about 17 MB more resident memory in both for every
+    actor (re)start (bench/session_churn.py). Loopback TCP carries the same traffic.
     """
     z = _section(cfg)
     check_name("role", role)
@@ -168,7 +176,20 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    if not _file_sets_shared_memory(z.config_file):
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
+
+
+def _file_sets_shared_memory(path: str) -> bool:
+    """True when the zenoh config file says anything about ``shared_memory`` (then it
+    decides); else zenav turns Zenoh's shared memory off (see :func:`zenoh_config`)."""
+    if not path:
+        return False
+    try:
+        return "shared_memory" in Path(path).read_text(errors="replace")
+    except OSError:
+        return False
 
 
 def open_session(cfg: RunConfig | ZenohSection, role: str,

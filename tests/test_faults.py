@@ -9,7 +9,10 @@ test has its own run name, so its own key space).
 
 from __future__ import annotations
 
+import json
 import re
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -403,3 +406,38 @@ def test_first_id_auto_is_stable_per_host_and_avoids_live_ids(router):
     finally:
         a.close()
         b.close()
+
+
+# -- memory ---------------------------------------------------------------------------------------
+
+def test_zenoh_shared_memory_is_off_unless_the_config_file_says(tmp_path):
+    """zenoh 1.10 sends payloads over 3 KB between processes of one host through a
+    16 MiB shared-memory pool per publisher, which the router and the subscribers keep
+    mapped after the publisher is gone (~17 MB each per actor restart): zenav turns it
+    off, unless the user's zenoh config file decides."""
+    from protocol.config import RunConfig
+    from protocol.session import zenoh_config
+
+    cfg = RunConfig()
+    for role in ("router", "learner", "actor"):
+        assert zenoh_config(cfg, role).get_json("transport/shared_memory/enabled") == "false"
+    own = tmp_path / "zenoh.json5"
+    own.write_text("{transport: {shared_memory: {enabled: true}}}")
+    cfg.zenoh.config_file = str(own)
+    assert zenoh_config(cfg, "actor").get_json("transport/shared_memory/enabled") == "true"
+
+
+def test_publisher_restarts_do_not_grow_router_and_subscriber_memory(tmp_path):
+    """Publishing sessions in processes of their own, one after the other (actor
+    restarts), against one router and one learner-like subscriber: their RSS stays put."""
+    out = tmp_path / "churn.json"
+    proc = subprocess.run(
+        [sys.executable, "bench/session_churn.py", "--sessions", "8", "--batches", "30",
+         "--modes", "noshm", "--json", str(out)], cwd=Path(__file__).resolve().parents[1],
+        capture_output=True, text=True, timeout=240, check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())["results"][0]
+    for role in ("router", "subscriber"):
+        r = result[role]
+        assert r["shm_mb_last"] == 0.0, r
+        assert r["growth_mb_after_first"] < 6.0, r  # with shared memory on: +17 MB steps
