@@ -5,7 +5,7 @@
 # prints RESULTS.md's tables (bench/results_table.py).
 #
 #   bash bench/reproduce.sh            # full: about 2-3 hours on a 2-core CPU machine
-#   bash bench/reproduce.sh --quick    # smoke run of every step: a few minutes
+#   bash bench/reproduce.sh --quick    # smoke run of every step (2 policies): ~10 minutes
 #   OUT=somewhere bash bench/reproduce.sh [--quick]   # results folder (default results/)
 #   SHIP=1 bash bench/reproduce.sh     # also copy the trained policies to actors/policies/
 #
@@ -42,6 +42,9 @@ POLICIES=(
   "laser-env1-paper|env1|laser|sac|$(steps 60000)|"
   "camera-env1|env1|camera|sac|$(steps 30000)|"
 )
+
+# --quick: the two main policies only (laser and camera), for a smoke run of each step
+(( QUICK )) && POLICIES=("${POLICIES[@]:0:2}")
 
 for spec in "${POLICIES[@]}"; do
   IFS='|' read -r name world obs algo steps extra <<<"$spec"

@@ -121,7 +121,12 @@ def camera_vs_laser(data: dict[str, Any]) -> str:
     for scenario in ("eval1", "eval2"):
         cam = pols.get("camera-env2", {}).get(scenario)
         las = pols.get("laser-env2", {}).get(scenario)
-        if cam and las and las["travel_time_s_mean"] > 0 and las["travel_distance_m_mean"] > 0:
+        if not (cam and las):
+            continue
+        if min(cam["all_finished_runs"] - cam["n_runs"], las["all_finished_runs"] - las["n_runs"]) < 0:
+            # time and distance until a failure compare nothing: only finished routes count
+            rows.append(f"| {scenario} | n/a: not every run finished | n/a |")
+        else:
             rows.append(f"| {scenario} | {cam['travel_time_s_mean'] / las['travel_time_s_mean']:.2f} "
                         f"| {cam['travel_distance_m_mean'] / las['travel_distance_m_mean']:.2f} |")
     return "\n".join(rows)

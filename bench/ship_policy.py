@@ -1,5 +1,6 @@
 """Ship a trained run as a named policy: ``actors/policies/<name>.{npz,json}`` plus its
-learning curve ``<name>-curve.png``; ``zenav eval --policy <name>`` then finds it.
+learning curve ``<name>-curve.png`` (and ``<name>-curve-1.png``, ... for the earlier
+parts of a resumed run); ``zenav eval --policy <name>`` then finds it.
 
     python bench/ship_policy.py RUN_DIR NAME [--note TEXT]
 
@@ -55,8 +56,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     rec = record(args.run, args.name, args.note)
     shutil.copyfile(args.run / "policy.npz", POLICIES / f"{args.name}.npz")
-    if (args.run / "curve.png").exists():
-        shutil.copyfile(args.run / "curve.png", POLICIES / f"{args.name}-curve.png")
+    for curve in sorted(args.run.glob("curve*.png")):  # curve-1.png: a resumed run's first part
+        shutil.copyfile(curve, POLICIES / f"{args.name}-{curve.name}")
     (POLICIES / f"{args.name}.json").write_text(json.dumps(rec, indent=2) + "\n")
     print(json.dumps(rec, indent=2))
     return 0
