@@ -40,12 +40,14 @@ class ReplayBuffer:
                       "reward": slice(o + a, o + a + 1),
                       "next_obs": slice(o + a + 1, 2 * o + a + 1),
                       "terminated": slice(2 * o + a + 1, 2 * o + a + 2)}
-        # The same for the insert hot path: slices of obs, action, next_obs, and the
-        # column indices of reward and terminated (1-D columns need no [:, None] view).
-        self._hot = (self._cols["obs"], self._cols["action"], o + a, self._cols["next_obs"],
-                     2 * o + a + 1)
         self.row_width = 2 * o + a + 2
         self._rows = np.zeros((self.capacity, self.row_width), np.float32)
+        # Views of the fields' columns over the whole ring, for the insert hot path (one
+        # slice per field and batch, no index tuple); reward and terminated are 1-D.
+        c = self._cols
+        self._ring_cols = (self._rows[:, c["obs"]], self._rows[:, c["action"]],
+                           self._rows[:, o + a], self._rows[:, c["next_obs"]],
+                           self._rows[:, 2 * o + a + 1])
         self._actor_id = np.zeros(self.capacity, np.int64)
         self._policy_version = np.zeros(self.capacity, np.int64)
         self._pos = 0
@@ -87,14 +89,15 @@ class ReplayBuffer:
             return 0
         start = self._pos
         if start + n <= self.capacity:  # the common case: one contiguous block, no wrap
-            rows, c = self._rows[start:start + n], self._hot
-            rows[:, c[0]] = obs
-            rows[:, c[1]] = action
-            rows[:, c[2]] = reward
-            rows[:, c[3]] = next_obs
-            rows[:, c[4]] = terminated
-            self._actor_id[start:start + n] = ids
-            self._policy_version[start:start + n] = versions
+            stop = start + n
+            c_obs, c_action, c_reward, c_next, c_term = self._ring_cols
+            c_obs[start:stop] = obs
+            c_action[start:stop] = action
+            c_reward[start:stop] = reward
+            c_next[start:stop] = next_obs
+            c_term[start:stop] = terminated
+            self._actor_id[start:stop] = ids
+            self._policy_version[start:stop] = versions
             self._pos = (start + n) % self.capacity
             self.size = min(self.size + n, self.capacity)
             self.total_added += n

@@ -305,15 +305,20 @@ def _raw_array(obj: Any, code: str, itemsize: int, ndim: int
     return (shape, data) if len(data) == size else None
 
 
+_TB_DTYPES = ("<f4", "<f4", "<f4", "<f4", "|b1", "|b1", "<i8")
+"""Wire dtypes of obs, next_obs, action, reward, terminated, truncated, policy_version."""
+
+
 def _transitions_fast(wire: dict[str, Any]) -> TransitionBatch | None:
     """A :class:`TransitionBatch` from a wire map (``v`` and ``type`` checked) that
     satisfies every rule of the generic path (``from_wire`` + ``__post_init__``), or None
     when anything differs; None never means valid, the generic path then decides.
 
-    Same rules, cheaper: the fields are matched against the one layout this type has
-    (no symbolic shapes), the four float columns are tested for NaN / Inf in one pass
-    over their bytes joined, the bool columns on their raw bytes, and the message is
-    built without re-running the checks of ``__post_init__``."""
+    Same rules, fewer steps: the fields are matched against the one layout this type has
+    (no symbolic shapes, no per-field calls), the four float columns are tested for
+    NaN / Inf in one pass over their bytes joined, the bool columns and the sign of the
+    policy versions on their raw bytes, and the message is built without re-running the
+    checks of ``__post_init__``."""
     keys = wire.keys()
     if not (keys >= _TB_REQUIRED and keys <= _TB_KEYS):
         return None
@@ -324,30 +329,50 @@ def _transitions_fast(wire: dict[str, Any]) -> TransitionBatch | None:
             and 0 <= seq <= INT64_MAX and 0 <= first_step <= INT64_MAX
             and 0 <= sent <= INT64_MAX):
         return None
-    if (obs := _raw_array(wire["obs"], "<f4", 4, 2)) is None:
+    # The seven array maps: dicts of exactly dtype, shape and data, of the right dtypes.
+    o, x, a, r, t, u, p = (wire["obs"], wire["next_obs"], wire["action"], wire["reward"],
+                           wire["terminated"], wire["truncated"], wire["policy_version"])
+    if not (o.__class__ is x.__class__ is a.__class__ is r.__class__ is t.__class__
+            is u.__class__ is p.__class__ is dict
+            and len(o) == len(x) == len(a) == len(r) == len(t) == len(u) == len(p) == 3
+            and (o.get("dtype"), x.get("dtype"), a.get("dtype"), r.get("dtype"),
+                 t.get("dtype"), u.get("dtype"), p.get("dtype")) == _TB_DTYPES):
         return None
-    obs_shape, obs_b = obs
-    n, obs_dim = obs_shape
-    if n > MAX_ROWS or obs_dim > MAX_DIM:
+    # Shapes: (N, obs_dim) twice, (N, act_dim), (N,) four times; every entry an int
+    # (not a bool, not a float that equals one) within its limits.
+    o_s, x_s, a_s = o.get("shape"), x.get("shape"), a.get("shape")
+    r_s, t_s, u_s, p_s = r.get("shape"), t.get("shape"), u.get("shape"), p.get("shape")
+    if not (o_s.__class__ is x_s.__class__ is a_s.__class__ is r_s.__class__ is t_s.__class__
+            is u_s.__class__ is p_s.__class__ is list
+            and len(o_s) == len(x_s) == len(a_s) == 2
+            and len(r_s) == len(t_s) == len(u_s) == len(p_s) == 1):
         return None
-    rows = [n]
-    if ((nxt := _raw_array(wire["next_obs"], "<f4", 4, 2)) is None or nxt[0] != obs_shape
-            or (act := _raw_array(wire["action"], "<f4", 4, 2)) is None
-            or act[0][0] != n or act[0][1] > MAX_DIM
-            or (rew := _raw_array(wire["reward"], "<f4", 4, 1)) is None or rew[0] != rows
-            or (term := _raw_array(wire["terminated"], "|b1", 1, 1)) is None
-            or term[0] != rows
-            or (trunc := _raw_array(wire["truncated"], "|b1", 1, 1)) is None
-            or trunc[0] != rows
-            or (pv := _raw_array(wire["policy_version"], "<i8", 8, 1)) is None
-            or pv[0] != rows):
+    n, obs_dim = o_s
+    act_dim = a_s[1]
+    if not (n.__class__ is int and obs_dim.__class__ is int and act_dim.__class__ is int
+            and 1 <= n <= MAX_ROWS and 1 <= obs_dim <= MAX_DIM and 1 <= act_dim <= MAX_DIM
+            and x_s[0].__class__ is x_s[1].__class__ is a_s[0].__class__ is r_s[0].__class__
+            is t_s[0].__class__ is u_s[0].__class__ is p_s[0].__class__ is int
+            and x_s == o_s and a_s[0] == r_s[0] == t_s[0] == u_s[0] == p_s[0] == n):
         return None
-    floats = np.frombuffer(obs_b + act[1] + rew[1] + nxt[1], _F4)  # one copy, one check
-    flags = term[1] + trunc[1]
+    # Data: bin of exactly the bytes the shape needs.
+    ob, xb, ab, rb = o.get("data"), x.get("data"), a.get("data"), r.get("data")
+    tb, ub, pb = t.get("data"), u.get("data"), p.get("data")
+    k_obs, k_act = n * obs_dim, n * act_dim
+    if not (ob.__class__ is xb.__class__ is ab.__class__ is rb.__class__ is tb.__class__
+            is ub.__class__ is pb.__class__ is bytes
+            and len(ob) == len(xb) == 4 * k_obs and len(ab) == 4 * k_act
+            and len(rb) == 4 * n and len(tb) == len(ub) == n and len(pb) == 8 * n):
+        return None
+    # Values: floats finite, bools 0 / 1, policy versions >= NO_POLICY (-1). A version
+    # is negative iff its last (most significant) byte is >= 0x80: only when one is, the
+    # exact min runs.
+    floats = np.frombuffer(ob + ab + rb + xb, _F4)  # one copy, one check
+    flags = tb + ub
     if not (all_finite(floats) and bool_bytes_ok(flags)):
         return None
-    versions = np.frombuffer(pv[1], _I8)
-    if versions.min() < NO_POLICY:
+    versions = np.frombuffer(pb, _I8)
+    if not pb[7::8].isascii() and versions.min() < NO_POLICY:
         return None
     pose = wire.get("pose")
     if pose is not None:
@@ -366,17 +391,15 @@ def _transitions_fast(wire: dict[str, Any]) -> TransitionBatch | None:
         if not all_finite(ranges) or ranges.min() < 0.0:
             return None
         ranges = ranges.reshape(raw[0])
-    k_obs, k_act = n * obs_dim, n * act[0][1]
     bools = np.frombuffer(flags, _B1)
+    k_rew = k_obs + k_act
     msg = object.__new__(TransitionBatch)
-    msg.__dict__.update(
-        actor_id=actor_id, seq=seq, first_step=first_step, policy_version=versions,
-        obs=floats[:k_obs].reshape(obs_shape),
-        action=floats[k_obs:k_obs + k_act].reshape(act[0]),
-        reward=floats[k_obs + k_act:k_obs + k_act + n],
-        next_obs=floats[k_obs + k_act + n:].reshape(obs_shape),
-        terminated=bools[:n], truncated=bools[n:], sent_time_ns=sent, pose=pose,
-        ranges_m=ranges)
+    msg.__dict__ = {
+        "actor_id": actor_id, "seq": seq, "first_step": first_step,
+        "policy_version": versions, "obs": floats[:k_obs].reshape(n, obs_dim),
+        "action": floats[k_obs:k_rew].reshape(n, act_dim), "reward": floats[k_rew:k_rew + n],
+        "next_obs": floats[k_rew + n:].reshape(n, obs_dim), "terminated": bools[:n],
+        "truncated": bools[n:], "sent_time_ns": sent, "pose": pose, "ranges_m": ranges}
     return msg
 
 
@@ -625,7 +648,8 @@ def decode_transitions(payload: bytes | bytearray | memoryview,
         return _decode_as(TransitionBatch, payload, max_bytes)  # raises the usual error
     for name in omit:
         wire.pop(name, None)
-    return TransitionBatch.from_wire(wire)
+    msg = _transitions_fast(wire)
+    return msg if msg is not None else TransitionBatch.from_wire(wire)  # which raises
 
 
 def decode_weights(payload: bytes | bytearray | memoryview,

@@ -574,7 +574,8 @@ def single_edits(w0: dict):
                 yield edited(lambda w, k=key, s=sub, v=value: w[k].__setitem__(s, v))
         yield edited(lambda w, k=key: w[k].__setitem__("x", 1))
         for i in range(len(w0[key]["shape"])):
-            for value in (True, 0, -1, 1.0, 2**64 - 1, None, "2"):
+            dim = w0[key]["shape"][i]
+            for value in (True, 0, -1, 1.0, float(dim), 2**64 - 1, None, "2"):
                 yield edited(lambda w, k=key, i=i, v=value: w[k]["shape"].__setitem__(i, v))
             for delta in (-1, 1):
                 yield edited(lambda w, k=key, i=i, d=delta: w[k]["shape"].__setitem__(
