@@ -79,6 +79,8 @@ log = logging.getLogger("zenav.actor")
 
 METRICS_PERIOD_S = 1.0
 DELIVERY_TIMEOUT_S = 30.0  # at stop, wait this long for the learner to confirm receipt
+RECEIPTS_SILENT_S = 10.0  # held this long without a receipt: say so (the learner sends
+# one every 0.1 s)
 
 
 @dataclass
@@ -195,6 +197,7 @@ class Actor:
         self._chunk = 1  # a held actor resumes once it has credit for this many steps
         self._holding = False  # the credit limit holds us (hysteresis)
         self._receipt = threading.Event()  # set by each receipt: wakes the throttle
+        self._last_receipt = time.monotonic()  # when the newest receipt came
         self._incarnation: int | None = None  # of the learner whose receipts we hold
         self._any_version = False  # take the next weights whatever their version
         self._refetch = False  # ask weights/latest from the main loop
@@ -268,6 +271,7 @@ class Actor:
             self._chunk = max(1, min(self._batch.capacity, cap // 2))
         else:  # the learner sets no limit
             self._limit = None
+        self._last_receipt = time.monotonic()
         self._receipt.set()
 
     def _new_learner(self, incarnation: int) -> None:
@@ -324,16 +328,22 @@ class Actor:
         The learner itself always drains, so delivery receipts stay prompt."""
         if not (self.cfg.actors.max_in_flight or self.cfg.learner.max_behind):
             return
-        t0 = time.monotonic()
+        t0 = last_log = time.monotonic()
         waited = False
         while True:
             self._receipt.clear()
             if not (self.stats.learner_alive and not stop.is_set() and self._held()):
                 break
             waited = True
-            if (self._batch.n
-                    and time.monotonic() - self._batch.opened >= self.cfg.actors.max_delay_s):
+            now = time.monotonic()
+            if self._batch.n and now - self._batch.opened >= self.cfg.actors.max_delay_s:
                 self._flush()
+            if now - self._last_receipt >= RECEIPTS_SILENT_S and now - last_log >= 10.0:
+                log.warning("actor %d: held by the rate limiter for %.0f s and no receipts "
+                            "from the learner for %.0f s (is %s allowed by access "
+                            "control?)", self.id, now - t0, now - self._last_receipt,
+                            self.keys.metrics(RECEIPTS_COMPONENT))
+                last_log = now
             self._receipt.wait(0.05)
         if waited:
             self.stats.throttle_waits += 1

@@ -32,6 +32,7 @@ Prints one JSON object (and writes it to ``--json`` if given).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -84,6 +85,7 @@ class Watch:
         self.banked_steps = 0
         self.learner: dict[str, Any] = {}
         self.incarnations: list[int] = []
+        self.owed_max = 0  # the most updates any learner incarnation owed
         self.bytes: dict[str, int] = defaultdict(int)
         self.counts: dict[str, int] = defaultdict(int)
         self.transition_rows = 0
@@ -118,6 +120,7 @@ class Watch:
         with self.lock:
             if m.component == "learner":
                 self.learner = m.values
+                self.owed_max = max(self.owed_max, int(m.values.get("owed_updates_max", 0)))
                 inc = m.values.get("incarnation")
                 if inc is not None and inc not in self.incarnations:
                     self.incarnations.append(inc)
@@ -224,6 +227,11 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
     values = {"updates": 123456, "buffer_size": 100000, "incarnation": 1797153846851892,
               **ingest.metrics()}
     sizes[f"metrics_learner_{actors}_actors"] = len(Metrics("learner", values).encode())
+    receipts = {"incarnation": 1797153846851892, "updates": 123456, "owed_updates": 480,
+                "headroom": 20, "actors_alive": actors, "credit_cap": 5}
+    for i in range(actors):
+        receipts.update({f"actor{1000 + i}_next_step": 1_234_567, f"actor{1000 + i}_credit": 3})
+    sizes[f"receipts_{actors}_actors"] = len(Metrics(RECEIPTS, receipts).encode())
     frame = rng.integers(0, 255, (e.camera_height, e.camera_width, 3), dtype=np.uint8)
     sizes["depth_request"] = len(DepthRequest(7, 99, frame).encode())
     sizes["depth_reply"] = len(DepthReply(7, 99, rng.random(e.n_beams, dtype=np.float32) + 0.2,
@@ -263,21 +271,22 @@ def main() -> None:
     watch = Watch(cfg, log_path)
 
     def sample() -> None:
-        trace = open(args.trace, "w") if args.trace else None
-        last = 0.0
-        while not stop.wait(min(args.sample_s, 1.0)):
-            now = time.monotonic()
-            if now - last >= args.sample_s:
-                watch.sample_rss(up.pid)
-                last = now
-            if trace is not None:
-                m = watch.learner
-                trace.write(json.dumps({"t": round(now - t_start, 1),
-                                        "env_steps": watch.env_steps(), **{
-                    k: m.get(k) for k in ("updates", "transitions_received",
-                                          "transitions_lost", "owed_updates",
-                                          "incarnation")}}) + "\n")
-                trace.flush()
+        with (open(args.trace, "w") if args.trace
+              else contextlib.nullcontext()) as trace:
+            last = 0.0
+            while not stop.wait(min(args.sample_s, 1.0)):
+                now = time.monotonic()
+                if now - last >= args.sample_s:
+                    watch.sample_rss(up.pid)
+                    last = now
+                if trace is not None:
+                    m = watch.learner
+                    trace.write(json.dumps({"t": round(now - t_start, 1),
+                                            "env_steps": watch.env_steps(), **{
+                        k: m.get(k) for k in ("updates", "transitions_received",
+                                              "transitions_lost", "owed_updates",
+                                              "incarnation")}}) + "\n")
+                    trace.flush()
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
@@ -377,6 +386,10 @@ def main() -> None:
         "sequence_gaps": summary.get("sequence_gaps"),
         "transitions_rejected": summary.get("transitions_rejected"),
         "actor_restarts": summary.get("actor_restarts"),
+        "max_behind": summary.get("max_behind"),
+        "owed_updates_max_last_learner": summary.get("owed_updates_max"),
+        "owed_updates_mean_last_learner": summary.get("owed_updates_mean"),
+        "owed_updates_max_seen": watch.owed_max,
         "learner_restarts_by_supervisor": summary.get("learner_restarts"),
         **memory_report(watch, warm_s=30.0), **bandwidth,
         "encoded_bytes": encoded_sizes(load_config(None)),
