@@ -31,6 +31,7 @@ from protocol.messages import DepthRequest, ProtocolError, decode_depth_reply
 log = logging.getLogger("zenav.depth_client")
 
 RETRY_INTERVAL_S = 0.5  # at most one query per this long while the service is missing
+ZENOH_TIMEOUT = "Timeout"  # the error reply Zenoh gives a query whose timeout expired
 STILL_WAITING_LOG_S = 30.0
 
 
@@ -122,12 +123,17 @@ class DepthServiceClient:
 
     def _ask(self, payload: bytes, frame_id: int) -> bytes | None:
         """The first reply's payload; None when no service answered within the timeout
-        (or none serves the key). A Zenoh error reply (the request was not valid) raises
-        DepthServiceError."""
+        (or none serves the key). An error reply from the service (the request was not
+        valid) raises DepthServiceError; the error Zenoh itself delivers when the timeout
+        expires is no answer."""
         for reply in self._querier.get(payload=payload):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             why = reply.err.payload.to_string() if reply.err is not None else "unknown error"
+            # Zenoh's own timeout error: from this session (no replier) or from the
+            # router or service session on the way (replier id 0, payload "Timeout")
+            if reply.replier_id is None or why == ZENOH_TIMEOUT:
+                return None
             raise DepthServiceError(f"actor {self.actor_id}: depth service refused frame "
                                     f"{frame_id}: {why}")
         return None

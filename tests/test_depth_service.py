@@ -19,7 +19,11 @@ import torch
 import zenoh
 
 from actors.dataset import render_depth_dataset
-from actors.depth_client import DepthServiceClient, DepthServiceError, DepthServiceStopped
+from actors.depth_client import (
+    DepthServiceClient,
+    DepthServiceError,
+    DepthServiceStopped,
+)
 from depth_service.model import DepthNet
 from depth_service.monodepth2_io import SHIPPED_WEIGHTS, load_configured_model
 from depth_service.service import DepthService, run_depth_service
@@ -27,10 +31,15 @@ from depth_service.train import evaluate_depth
 from protocol.camera import depth_to_ranges
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import (DepthReply, DepthRequest, Metrics, decode_depth_reply,
-                               decode_depth_request, decode_metrics)
-from protocol.session import (AliveWatcher, open_session, query_one,
-                              wait_for)
+from protocol.messages import (
+    DepthReply,
+    DepthRequest,
+    Metrics,
+    decode_depth_reply,
+    decode_depth_request,
+    decode_metrics,
+)
+from protocol.session import AliveWatcher, open_session, query_one, wait_for
 
 torch.set_num_threads(1)
 RUN = "depthtest"
@@ -114,7 +123,7 @@ def test_concurrent_askers_are_batched_and_each_gets_its_own_answer(served):
         try:
             results[i] = [(v, client.ranges(frame(v), None))
                           for v in (10 + 40 * i + 7 * j for j in range(n_frames))]
-        except BaseException as exc:  # reported in the main thread
+        except BaseException as exc:  # noqa: BLE001 (reported in the main thread)
             errors.append(exc)
 
     threads = [threading.Thread(target=actor, args=(i,)) for i in range(n_actors)]
@@ -231,7 +240,7 @@ def test_actors_in_step_share_batches(router, sessions):
         try:
             for v in range(30):
                 client.ranges(frame(v + i), None)
-        except BaseException as exc:  # reported in the main thread
+        except BaseException as exc:  # noqa: BLE001 (reported in the main thread)
             errors.append(exc)
 
     threads = [threading.Thread(target=actor, args=(i,)) for i in range(2)]
@@ -318,6 +327,43 @@ def test_client_waits_for_a_missing_service_then_succeeds(router, sessions, capl
         service.close()
     assert "depth service not answering" in caplog.text and "waiting" in caplog.text
     assert client.stats()["replies"] == 1 and client.stats()["waited_s"] > 0
+
+
+def test_client_asks_again_after_a_timeout(router, sessions):
+    """A service that takes the query but does not answer within depth.timeout_s (Zenoh
+    then delivers its own "Timeout" error): the client asks again, it does not fail."""
+    service_session, asker = sessions
+    cfg = make_config(router, timeout_s=0.3)
+    value = expected_ranges(70, cfg)
+    answer_now = threading.Event()
+    held: list[zenoh.Query] = []
+
+    def maybe_answer(query: zenoh.Query) -> None:
+        if not answer_now.is_set():
+            held.append(query)  # no answer, no final: the asker's timeout runs out
+            return
+        request = decode_depth_request(query.payload.to_bytes())
+        query.reply(KEYS.depth_infer, DepthReply(request.actor_id, request.frame_id,
+                                                 value).encode())
+        query.drop()
+
+    queryable = service_session.declare_queryable(KEYS.depth_infer, maybe_answer)
+    client = DepthServiceClient(asker, cfg, actor_id=6, retry_interval_s=0.1)
+    out: list[np.ndarray] = []
+    t = threading.Thread(target=lambda: out.append(client.ranges(frame(70), None)))
+    try:
+        t.start()
+        assert wait_for(lambda: client.timeouts >= 2, 10), (client.stats(), out)
+        answer_now.set()
+        t.join(10)
+        assert out and out[0] == pytest.approx(value)
+        assert client.stats()["replies"] == 1 and client.retries >= 2
+    finally:
+        answer_now.set()
+        t.join(10)
+        for q in held:
+            q.drop()
+        queryable.undeclare()
 
 
 def test_a_stop_event_ends_the_wait(router, sessions):
