@@ -34,7 +34,7 @@ not depend on them):
   overhead <= 15 %), and ``ratio_batched_to_unbatched_4_actors_<model>`` (target >= 1.5).
   The keys without the ``_<model>`` suffix are the default (small) model's.
 
-Each service figure counts ``--seconds`` (at least 10 forward passes of 4 frames: the
+Each service figure counts ``--seconds`` (at least 6 forward passes of 4 frames: the
 full model's windows are longer) after a warm-up of at least 3 passes; actors count whole
 query cycles. Each round measures every figure once, interleaved (so a change of machine
 load hits them alike), the bare model just before the service it is compared with;
@@ -43,7 +43,7 @@ ratios (the two sides measured back to back). The model runs with ``--threads`` 
 (depth.threads, default 1); actors and Zenoh share the rest of the machine. Prints ONE
 JSON object. Usage::
 
-    python bench/depth_service.py [--seconds 1] [--rounds 3] [--models small resnet18]
+    python bench/depth_service.py [--seconds 1] [--rounds 5] [--models small resnet18]
                                   [--zenoh-mode peer|client]
 """
 
@@ -228,7 +228,7 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int,
     # windows long enough for many batches of the slowest figure (4 frames a pass): the
     # slow model gets proportionally longer ones, and a warm-up of a few passes
     b4_s = probe_forward_s(laser, frames, max(ACTOR_COUNTS))
-    window = max(seconds, 10.0 * b4_s)
+    window = max(seconds, 6.0 * b4_s)
     warmup = max(WARMUP_S, 3.0 * b4_s)
     bare_window = max(seconds, 6.0 * b4_s)
     try:
@@ -273,12 +273,12 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0,
-                        help="counted seconds per figure; at least 10 forward passes of 4 "
+                        help="counted seconds per figure; at least 6 forward passes of 4 "
                              "frames (so resnet18 gets longer ones)")
     parser.add_argument("--models", nargs="+", default=["small", "resnet18"],
                         choices=sorted(SIZES))
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the model")
-    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds; medians")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds; medians")
     parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                         help="session mode of the actors and the service (default: peer, "
                              "the shipped zenoh.mode; client: all through the router)")
