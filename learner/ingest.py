@@ -27,7 +27,7 @@ from protocol.messages import (
     NO_POLICY,
     RECORDER_COLUMNS,
     ProtocolError,
-    decode_transitions,
+    TransitionsDecoder,
 )
 
 log = logging.getLogger("zenav.learner")
@@ -74,6 +74,7 @@ class Ingest:
         self._lag_rows = 0
         self._lag_pending: list[tuple[int, np.ndarray]] = []  # (updates, versions) per batch
         self._parsed_keys: dict[str, tuple] = {}  # key expression -> Keys.parse result
+        self._decoder = TransitionsDecoder(omit=RECORDER_ONLY)  # decode_transitions, faster
 
     def reject(self, actor_id: int | None, reason: str, detail: str) -> None:
         self.rejected += 1
@@ -100,7 +101,7 @@ class Ingest:
                 self._parsed_keys[key] = parsed
         kind, key_id = parsed
         try:
-            msg = decode_transitions(payload, omit=RECORDER_ONLY)
+            msg = self._decoder.decode(payload, key)
         except ProtocolError as exc:
             self.reject(key_id, "malformed", str(exc))
             return 0

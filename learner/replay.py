@@ -19,6 +19,8 @@ class ReplayError(ValueError):
 
 
 _FLOAT_FIELDS = ("obs", "action", "reward", "next_obs")
+_ACTION_LIMIT = 1.0 + 1e-6  # |action| <= 1, with float32 rounding slack
+_INT64 = np.dtype(np.int64)
 
 
 class ReplayBuffer:
@@ -78,13 +80,18 @@ class ReplayBuffer:
         finite values; only the sizes against this buffer and the action range are
         checked then (the learner's ingest hot path).
         """
-        if checked:
-            n = self._validate_decoded(obs, action, reward)
+        if checked:  # the hot path, inline: a decoded batch
+            n = reward.shape[0]
+            if (obs.shape[1] != self.obs_dim or action.shape[1] != self.act_dim
+                    or (n and np.abs(action).max() > _ACTION_LIMIT)):
+                self._validate_decoded(obs, action, reward)  # raises, naming the field
         else:
             n = self._validate(obs, action, reward, next_obs, terminated)
         ids = (actor_id if actor_id.__class__ is int and 0 <= actor_id < 2**63
                else self._int_column("actor_id", actor_id, n))
-        versions = self._int_column("policy_version", policy_version, n)
+        versions = (policy_version if policy_version.__class__ is np.ndarray
+                    and policy_version.dtype == _INT64 and policy_version.shape == (n,)
+                    else self._int_column("policy_version", policy_version, n))
         if n == 0:
             return 0
         start = self._pos
@@ -142,7 +149,7 @@ class ReplayBuffer:
             if not np.isfinite(arrays[name]).all():
                 bad = int(np.flatnonzero(~np.isfinite(arrays[name]).reshape(n, -1).all(1))[0])
                 raise ReplayError(f"{name}: non-finite value in transition {bad}")
-        if n and np.abs(action).max() > 1.0 + 1e-6:
+        if n and np.abs(action).max() > _ACTION_LIMIT:
             raise ReplayError(f"action: values must lie in [-1, 1], got max |a| = "
                               f"{float(np.abs(action).max()):.4g}")
         return n
@@ -152,7 +159,7 @@ class ReplayBuffer:
         if obs.shape[1] != self.obs_dim or action.shape[1] != self.act_dim:
             raise ReplayError(f"obs / action: expected {self.obs_dim} / {self.act_dim} "
                               f"columns, got {obs.shape[1]} / {action.shape[1]}")
-        if n and np.abs(action).max() > 1.0 + 1e-6:
+        if n and np.abs(action).max() > _ACTION_LIMIT:
             raise ReplayError(f"action: values must lie in [-1, 1], got max |a| = "
                               f"{float(np.abs(action).max()):.4g}")
         return n

@@ -26,11 +26,14 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import operator
 import re
+import struct
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Self, TypeVar
 
+import msgpack
 import numpy as np
 
 from protocol.codec import (
@@ -652,6 +655,194 @@ def decode_transitions(payload: bytes | bytearray | memoryview,
     return msg if msg is not None else TransitionBatch.from_wire(wire)  # which raises
 
 
+_VARYING_INTS = ("seq", "first_step", "sent_time_ns")
+"""The int fields of transitions that change from one batch of an actor to the next."""
+_UINT_SIZES = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
+"""msgpack uint8 / 16 / 32 / 64 markers -> bytes of big-endian value that follow."""
+_UINT_FORMATS = {1: "B", 2: "H", 4: "I", 8: "Q"}
+"""Bytes of a big-endian uint -> its struct format (with ">")."""
+
+
+@dataclass(frozen=True, slots=True)
+class _BatchLayout:
+    """The exact bytes of one actor's batches but for their varying parts, learnt from a
+    payload that passed every check. A payload has this layout iff it is ``split.size``
+    bytes of ``pieces[0]``, slot 0, ``pieces[1]``, slot 1, ..., ``pieces[-1]`` (every fixed
+    byte the same): ``split`` unpacks exactly that sequence, the slots as the big-endian
+    uints seq, first_step, sent_time_ns (``ints``: their slot indices; ``fixints``: the
+    indices of those written as a positive fixint, the byte itself) and as the bin data
+    of the columns (``columns``: the slot indices of policy_version, obs, action, reward,
+    next_obs, terminated, truncated; any other slot: data of an omitted column).
+    ``n, obs_dim, act_dim``: the shapes; ``actor_id``: the one value such payloads have."""
+
+    split: struct.Struct
+    pieces: tuple[bytes, ...]
+    ints: operator.itemgetter
+    fixints: tuple[int, ...]
+    columns: operator.itemgetter
+    actor_id: int
+    n: int
+    obs_dim: int
+    act_dim: int
+
+
+class TransitionsDecoder:
+    """``decode_transitions(payload, max_bytes, omit)`` for the stream of batches of a
+    few actors, faster: the learner's ingest hot path.
+
+    Each actor's encoder writes every batch with the same bytes but for the varying
+    values (seq, first_step, sent_time_ns, the columns' data). From a payload that
+    passed every check, the decoder learns that layout: the bytes fixed, and where the
+    varying values sit. A payload of the same length that holds exactly those fixed
+    bytes has the same msgpack structure (keys, types, dtypes, shapes, sizes, map and
+    bin headers), so only what varies is checked: the ints (<= int64), floats finite,
+    bools 0 / 1, policy versions >= -1. Anything else (another length, any fixed byte
+    different, any check failing) takes the full path, which rejects it and names the
+    field. The omitted columns are dropped unread on both paths; a batch carrying a
+    non-omitted optional column always takes the full path.
+
+    ``stream`` (any hashable, e.g. the key expression) says whose batch it is, so that
+    only that stream's layouts are tried; at most ``max_layouts`` layouts are kept (then
+    all are forgotten). Not thread-safe: one decoder per receiving loop."""
+
+    def __init__(self, omit: tuple[str, ...] = RECORDER_COLUMNS,
+                 max_bytes: int = MAX_PAYLOAD_BYTES, max_layouts: int = 1024) -> None:
+        if not TransitionBatch.OPTIONAL.issuperset(omit):
+            raise ValueError(f"omit: {sorted(set(omit) - TransitionBatch.OPTIONAL)} are "
+                             f"not optional columns of transitions")
+        self.omit, self.max_bytes, self.max_layouts = tuple(omit), max_bytes, max_layouts
+        self._layouts: dict[tuple[Any, int], list[_BatchLayout]] = {}  # (stream, size)
+        self._count = 0
+        self.hits = self.misses = 0  # batches decoded through a layout / the full path
+
+    def decode(self, payload: bytes | bytearray | memoryview, stream: Any = None
+               ) -> TransitionBatch:
+        """The batch in ``payload``; raises ProtocolError exactly as decode_transitions."""
+        if payload.__class__ is bytes and (
+                layouts := self._layouts.get((stream, len(payload)))):
+            for layout in layouts:
+                msg = _match_layout(layout, payload)
+                if msg is not None:
+                    self.hits += 1
+                    return msg
+        self.misses += 1
+        wire = unpack(payload, self.max_bytes)
+        if _message_class(wire) is not TransitionBatch:
+            return _decode_as(TransitionBatch, payload, self.max_bytes)  # raises
+        learn = payload.__class__ is bytes and not any(
+            wire.get(name) is not None for name in TransitionBatch.OPTIONAL
+            if name not in self.omit)
+        order = list(wire.items()) if learn else None
+        for name in self.omit:
+            wire.pop(name, None)
+        msg = _transitions_fast(wire)
+        if msg is None:
+            return TransitionBatch.from_wire(wire)  # which raises
+        if order is not None and (layout := _learn_layout(payload, order, msg)) is not None:
+            if self._count >= self.max_layouts:
+                self._layouts.clear()
+                self._count = 0
+            self._layouts.setdefault((stream, layout.split.size), []).append(layout)
+            self._count += 1
+        return msg
+
+
+def _learn_layout(payload: bytes, order: list[tuple[str, Any]], msg: TransitionBatch
+                  ) -> _BatchLayout | None:
+    """The layout of a valid payload (``order``: its unpacked map, in payload order), or
+    None when its bytes are not what re-packing the map piece by piece gives back (a
+    sender whose encoder differs from this one: its batches take the full path)."""
+    packer = msgpack.Packer(use_bin_type=True)
+    pieces: list[bytes] = []
+    slot_formats: list[str] = []  # struct format of each slot, in payload order
+    named: dict[str, int] = {}  # field -> its slot index
+    fixints: list[str] = []
+    piece, pos = bytearray(packer.pack_map_header(len(order))), 0
+
+    def cut(name: str, size: int, fmt: str) -> None:  # end the fixed piece before a slot
+        nonlocal piece, pos
+        pieces.append(bytes(piece))
+        named[name] = len(slot_formats)
+        slot_formats.append(fmt)
+        pos += len(piece) + size
+        piece = bytearray()
+
+    for key, value in order:
+        piece += packer.pack(key)
+        if key in _VARYING_INTS:
+            packed = packer.pack(value)
+            if packed[0] < 0x80:  # positive fixint: the byte is the value
+                cut(key, 1, "B")
+                fixints.append(key)
+            elif _UINT_SIZES.get(packed[0]) == len(packed) - 1:
+                piece += packed[:1]  # the uint marker is fixed, its value varies
+                cut(key, len(packed) - 1, _UINT_FORMATS[len(packed) - 1])
+            else:
+                return None
+        elif isinstance(value, dict) and key in TransitionBatch.ARRAYS:
+            piece += packer.pack_map_header(len(value))
+            for sub, item in value.items():
+                piece += packer.pack(sub)
+                if sub == "data" and isinstance(item, bytes) and item:
+                    piece += packer.pack(item)[:-len(item)]  # the bin header is fixed
+                    cut(key, len(item), f"{len(item)}s")
+                else:
+                    piece += packer.pack(item)
+        else:
+            piece += packer.pack(value)
+    pieces.append(bytes(piece))
+    pos += len(piece)
+    columns = ("policy_version", "obs", "action", "reward", "next_obs", "terminated",
+               "truncated")
+    if pos != len(payload) or not all(c in named for c in (*columns, *_VARYING_INTS)):
+        return None
+    fmt = ">" + "".join(f"{len(p)}s{f}" for p, f in zip(pieces, slot_formats))
+    layout = _BatchLayout(
+        struct.Struct(f"{fmt}{len(pieces[-1])}s"), tuple(pieces),
+        operator.itemgetter(*(named[k] for k in _VARYING_INTS)),
+        tuple(named[k] for k in fixints), operator.itemgetter(*(named[c] for c in columns)),
+        msg.actor_id, len(msg), msg.obs_dim, msg.act_dim)
+    return layout if _match_layout(layout, payload) is not None else None  # bytes agree
+
+
+def _match_layout(layout: _BatchLayout, q: bytes) -> TransitionBatch | None:
+    """The batch in ``q`` if it has ``layout`` and its varying values pass the checks."""
+    try:
+        split = layout.split.unpack(q)  # exactly layout.split.size bytes, or struct.error
+    except struct.error:
+        return None
+    if split[::2] != layout.pieces:  # every fixed byte in place
+        return None
+    slots = split[1::2]
+    seq, first_step, sent = layout.ints(slots)
+    if sent > INT64_MAX or first_step > INT64_MAX or seq > INT64_MAX:
+        return None
+    for i in layout.fixints:
+        if slots[i] >= 0x80:  # not a positive fixint: another msgpack type
+            return None
+    pv, o, a, r, x, t, u = layout.columns(slots)
+    floats = np.frombuffer(b"".join((o, a, r, x)), _F4)  # one copy, one check
+    flags = t + u
+    if (np.count_nonzero(np.isfinite(floats)) != floats.size  # codec.all_finite
+            or flags.translate(None, b"\x00\x01")):  # codec.bool_bytes_ok
+        return None
+    versions = np.frombuffer(pv, _I8)
+    if not pv[7::8].isascii() and versions.min() < NO_POLICY:
+        return None
+    n, obs_dim, act_dim = layout.n, layout.obs_dim, layout.act_dim
+    bools = np.frombuffer(flags, _B1)
+    k_obs = n * obs_dim
+    k_rew = k_obs + n * act_dim
+    msg = object.__new__(TransitionBatch)
+    msg.__dict__ = {
+        "actor_id": layout.actor_id, "seq": seq, "first_step": first_step,
+        "policy_version": versions, "obs": floats[:k_obs].reshape(n, obs_dim),
+        "action": floats[k_obs:k_rew].reshape(n, act_dim), "reward": floats[k_rew:k_rew + n],
+        "next_obs": floats[k_rew + n:].reshape(n, obs_dim), "terminated": bools[:n],
+        "truncated": bools[n:], "sent_time_ns": sent, "pose": None, "ranges_m": None}
+    return msg
+
+
 def decode_weights(payload: bytes | bytearray | memoryview,
                    max_bytes: int = MAX_PAYLOAD_BYTES) -> PolicyWeights:
     """A :class:`PolicyWeights` (any other message type is a ProtocolError)."""
@@ -690,6 +881,7 @@ __all__ = [
     "NO_POLICY",
     "OUTCOMES",
     "PROTOCOL_VERSION",
+    "RECORDER_COLUMNS",
     "DepthReply",
     "DepthRequest",
     "EpisodeStats",
@@ -698,6 +890,7 @@ __all__ = [
     "PolicyWeights",
     "ProtocolError",
     "TransitionBatch",
+    "TransitionsDecoder",
     "decode",
     "decode_depth_reply",
     "decode_depth_request",

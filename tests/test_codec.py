@@ -31,6 +31,7 @@ from protocol.messages import (
     PolicyWeights,
     ProtocolError,
     TransitionBatch,
+    TransitionsDecoder,
     decode,
     decode_depth_reply,
     decode_depth_request,
@@ -39,6 +40,7 @@ from protocol.messages import (
     decode_transitions,
     decode_weights,
 )
+from protocol.messages import _match_layout as match_layout
 from protocol.messages import _transitions_fast as transitions_fast
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -683,6 +685,192 @@ def test_size_limits_hold_on_the_fast_path():
                 decode(repack(w))
         else:
             assert len(decode(repack(w))) == 1
+
+
+# -- TransitionsDecoder: learnt byte layouts, the same verdicts ----------------------------
+
+def same_verdict(decoder: TransitionsDecoder, payload, omit=RECORDER_COLUMNS) -> bool:
+    """``decoder.decode`` and ``decode_transitions`` agree: both reject, or both return
+    the same batch. True when accepted."""
+    try:
+        expected = decode_transitions(payload, omit=omit)
+    except ProtocolError:
+        expected = None
+    try:
+        got = decoder.decode(payload)
+    except ProtocolError:
+        got = None
+    assert (got is None) == (expected is None), f"verdicts differ on {bytes(payload)!r}"
+    if got is not None:
+        assert_same(got, expected)
+        assert all(not getattr(got, f).flags.writeable for f in TransitionBatch.ARRAYS
+                   if getattr(got, f) is not None)
+    return got is not None
+
+
+def layout_accepts(decoder: TransitionsDecoder, payload: bytes) -> bool:
+    """Whether one of the decoder's learnt layouts accepts ``payload`` by itself."""
+    return any(match_layout(layout, payload) is not None
+               for layout in decoder._layouts.get((None, len(payload)), ()))
+
+
+def stream(n: int = 4, obs_dim: int = 3, act_dim: int = 2, actor_id: int = 2,
+           seqs=range(3), **changes):
+    """Valid payloads of one actor, in sequence (random values, the same shapes)."""
+    rng = np.random.default_rng(actor_id)
+    for seq in seqs:
+        fields = {"actor_id": actor_id, "seq": seq, "first_step": seq * n % 2**63,
+                  "policy_version": rng.integers(NO_POLICY, 10, n),
+                  "obs": rng.standard_normal((n, obs_dim)),
+                  "action": rng.uniform(-1, 1, (n, act_dim)),
+                  "reward": rng.standard_normal(n), "next_obs": rng.standard_normal((n, obs_dim)),
+                  "terminated": rng.random(n) < 0.5, "truncated": rng.random(n) < 0.5,
+                  **changes}
+        yield TransitionBatch(**fields).encode()
+
+
+def test_decoder_learns_each_actors_layout_and_decodes_like_decode_transitions():
+    decoder = TransitionsDecoder()
+    seqs = [0, 1, 126, 127, 128, 129, 255, 256, 300, 65535, 65536, 2**32 - 1, 2**32,
+            2**63 - 1]
+    payloads = [*stream(seqs=seqs), *stream(actor_id=5, seqs=seqs),
+                *stream(seqs=range(10, 14), pose=np.zeros((4, 3))),
+                *stream(seqs=range(20, 24), pose=np.zeros((4, 3)), ranges_m=np.ones((4, 2))),
+                *stream(64, 14, 2, actor_id=9, seqs=range(5))]
+    for p in payloads:
+        assert same_verdict(decoder, p)
+    assert decoder.hits > len(payloads) // 3 and decoder.misses < len(payloads)
+    for p in payloads:  # every layout is known now: each valid batch takes it
+        assert layout_accepts(decoder, p)
+        assert same_verdict(decoder, p)
+
+
+@pytest.mark.parametrize("seqs", [[200, 201, 202], [5, 6, 7]])  # uint8 / fixint ints
+def test_decoder_layouts_accept_no_byte_the_full_path_rejects(seqs):
+    """Every byte of a learnt payload replaced by several values: the learnt layout
+    accepts only what decode_transitions accepts, and decodes it the same."""
+    decoder = TransitionsDecoder()
+    learn, *others = stream(3, 2, 2, seqs=seqs, pose=np.zeros((3, 3)))
+    assert same_verdict(decoder, learn) and decoder._count == 1
+    accepted = 0
+    for base in (learn, *others):
+        for i in range(len(base)):
+            for value in {0x00, 0x01, 0x7F, 0x80, 0xC0, 0xCC, 0xFF, base[i] ^ 0x01,
+                          base[i] ^ 0x80}:
+                q = base[:i] + bytes([value]) + base[i + 1:]
+                if layout_accepts(decoder, q):
+                    accepted += 1
+                    assert decode_transitions(q, omit=RECORDER_COLUMNS) is not None
+                same_verdict(decoder, q)
+    assert accepted > 1000  # the data bytes, the varying ints
+    for cut in (1, 7, len(learn) // 2):
+        assert not layout_accepts(decoder, learn[:-cut])
+        assert not layout_accepts(decoder, learn + learn[-cut:])
+
+
+def test_decoder_checks_the_varying_values():
+    decoder = TransitionsDecoder()
+    good = TransitionBatch(
+        actor_id=1, seq=300, first_step=1200, policy_version=np.array([-1, 0, 5, 2]),
+        obs=np.zeros((4, 3)), action=np.zeros((4, 2)), reward=np.zeros(4),
+        next_obs=np.zeros((4, 3)), terminated=np.zeros(4, bool), truncated=np.ones(4, bool))
+    assert same_verdict(decoder, good.encode())
+
+    def edited(field, index, value, dtype):
+        w = msgpack.unpackb(good.encode())
+        x = np.frombuffer(w[field]["data"], dtype).copy()
+        x[index] = value
+        w[field]["data"] = x.tobytes()
+        return repack(w)
+
+    cases = [(f, i, bad, np.float32, False) for f in ("obs", "action", "reward", "next_obs")
+             for i in (0, -1) for bad in (math.nan, math.inf, -math.inf)]
+    cases += [(f, i, b, np.uint8, b <= 1) for f in ("terminated", "truncated")
+              for i in (0, -1) for b in (1, 2, 255)]
+    cases += [("policy_version", i, v, np.int64, v >= -1) for i in (0, -1)
+              for v in (-1, -2, -(2**63), 2**63 - 1)]
+    for field, index, value, dtype, ok in cases:
+        q = edited(field, index, value, dtype)
+        assert len(q) == len(good.encode())
+        assert layout_accepts(decoder, q) == ok, (field, index, value)
+        assert same_verdict(decoder, q) == ok
+    w = msgpack.unpackb(good.encode())
+    raw = good.encode()
+    at = raw.index(b"\xa3seq\xcd") + 5  # seq = 300 is a uint16: over int64 as a uint64
+    too_big = raw[:at - 1] + b"\xcf" + (2**63).to_bytes(8, "big") + raw[at + 2:]
+    with pytest.raises(ProtocolError, match=r"transitions\.seq: 9223372036854775808 is"):
+        decoder.decode(too_big)
+    w["seq"] = 2**63 - 1
+    assert same_verdict(decoder, repack(w))  # learns the uint64 layout
+    assert not layout_accepts(decoder, too_big) and not same_verdict(decoder, too_big)
+
+
+def test_decoder_learns_nothing_from_another_encoder_or_kept_columns():
+    good = next(stream(seqs=[5]))
+    raw = bytearray(good)
+    at = raw.index(b"\xa3seq\x05") + 4  # seq = 5 as a (valid, non-canonical) uint8
+    odd = bytes(raw[:at] + b"\xcc\x05" + raw[at + 1:])
+    decoder = TransitionsDecoder()
+    assert decode_transitions(odd).seq == 5 and same_verdict(decoder, odd)
+    assert decoder._count == 0
+    raw = bytearray(next(stream(seqs=[300])))
+    at = raw.index(b"\xa3seq\xcd") + 4  # seq = 300 as an int16: the same length
+    assert same_verdict(decoder, bytes(raw[:at] + b"\xd1" + raw[at + 1:]))
+    assert decoder._count == 0
+    assert same_verdict(decoder, bytearray(good)) and decoder._count == 0  # not bytes
+    keep = TransitionsDecoder(omit=("ranges_m",))  # the pose is read: full path only
+    for p in stream(seqs=range(3), pose=np.zeros((4, 3))):
+        assert same_verdict(keep, p, omit=("ranges_m",))
+    assert keep._count == 0 and keep.hits == 0
+    nan_pose = TransitionBatch(**{**vars(decode_transitions(good)),
+                                  "pose": np.zeros((4, 3))}).to_wire()
+    nan_pose["pose"]["data"] = np.full((4, 3), np.nan, np.float32).tobytes()
+    with pytest.raises(ProtocolError, match=r"transitions\.pose: contains NaN"):
+        keep.decode(repack(nan_pose))
+    assert decoder.decode(repack(nan_pose)).pose is None  # omitted: dropped unread
+    with pytest.raises(ValueError, match="not optional columns"):
+        TransitionsDecoder(omit=("obs",))
+
+
+def test_decoder_keeps_a_bounded_number_of_layouts_per_stream():
+    decoder = TransitionsDecoder(max_layouts=3)
+    for actor in range(10):
+        for p in stream(actor_id=actor, seqs=range(2)):
+            assert same_verdict(decoder, p)
+        assert decoder._count <= 3
+        assert sum(map(len, decoder._layouts.values())) == decoder._count
+    keyed = TransitionsDecoder()
+    a, b = next(stream(actor_id=1, seqs=[9])), next(stream(actor_id=2, seqs=[9]))
+    assert keyed.decode(a, "k1").seq == keyed.decode(b, "k2").seq == 9
+    assert (keyed.decode(a, "k1"), keyed.hits) and keyed.hits == 1
+    keyed.decode(b, "k1")  # another stream's layout is not tried: the full path
+    assert (keyed.hits, keyed.misses) == (1, 3)
+
+
+@given(transition_batches(), st.data())
+@FUZZ
+def test_decoder_agrees_with_decode_transitions_on_mutated_streams(msg, data):
+    """Learn from a valid batch, then decode another batch of the same shapes with NaN /
+    Inf, bad bools or versions, flipped or cut bytes: the same verdicts."""
+    decoder = TransitionsDecoder()
+    first = msg.encode()
+    assert same_verdict(decoder, first)
+    w = wire(msg)
+    w["seq"], w["sent_time_ns"] = w["seq"] + 1, data.draw(st.integers(0, 2**64 - 1))
+    for _ in range(data.draw(st.integers(0, 2))):
+        field = data.draw(st.sampled_from(sorted(k for k, v in w.items()
+                                                 if isinstance(v, dict))))
+        b = bytearray(w[field]["data"])
+        if b:
+            i = data.draw(st.integers(0, len(b) - 1))
+            b[i] = data.draw(st.sampled_from([0x00, 0x01, 0x02, 0x7F, 0x80, 0xC0, 0xFF]))
+            w[field]["data"] = bytes(b)
+    second = bytearray(repack(w))
+    for _ in range(data.draw(st.integers(0, 2))):
+        i = data.draw(st.integers(0, len(second) - 1))
+        second[i] ^= data.draw(st.integers(1, 255))
+    same_verdict(decoder, bytes(second))
+    same_verdict(decoder, bytes(second[:data.draw(st.integers(0, len(second)))]))
 
 
 # -- the spec and the hot path ------------------------------------------------------------
