@@ -3,16 +3,20 @@ a bare zenoh-python subscriber receiving the same payloads in the same run.
 
 Three processes, like ``zenav up``: a router (spawned), a publisher (spawned, an actor
 stand-in putting TransitionBatch messages with the transitions QoS: reliable, BLOCK)
-and this process, the receiver. Each round runs four phases, each on its own key so that
+and this process, the receiver. Each round runs three phases, each on its own key so that
 no sample of one phase leaks into another:
 
 - ``bare``: the publisher encodes every batch (fresh seq and time, as an actor does);
   the subscriber callback copies the payload out of Zenoh (``sample.payload.to_bytes()``)
   and counts it. The reference the target is stated against.
 - ``zenav``: the same payload stream into the learner's own ingest,
-  ``learner.ingest.Ingest.ingest(key, payload)``: key check, ``decode_transitions``
-  (full validation), per-actor sequence accounting, ``ReplayBuffer.add_batch`` into the
-  preallocated ring (learner/replay.py), one insert per message.
+  ``learner.ingest.Ingest.ingest(key, payload)``: key check, decoding with the full
+  validation of ``decode_transitions`` (through ``protocol.messages.TransitionsDecoder``:
+  a batch whose bytes match the layout learnt from an earlier validated batch of the same
+  actor has only its varying values checked), per-actor sequence accounting,
+  ``ReplayBuffer.add_batch`` into the preallocated ring (learner/replay.py), one insert
+  per message. ``decoder_layout_batches`` / ``decoder_full_path_batches`` say how many
+  batches took each way.
 - ``ceiling``: the publisher puts one pre-encoded payload over and over (no encoding);
   bare callback. The transport's own ceiling in Python, for context.
 
@@ -208,6 +212,8 @@ def main() -> int:
         "transitions_sent": args.rounds * args.batches * args.batch_size,
         "transitions_received": totals["transitions_received"],
         "transitions_rejected": totals["transitions_rejected"],
+        "decoder_layout_batches": ingest.decoder.hits,
+        "decoder_full_path_batches": ingest.decoder.misses,
         "sequence_gaps": totals["sequence_gaps"],
         "rounds_transitions_per_s": {k: [round(x) for x in v] for k, v in rates.items()},
         "ingest": "learner.ingest.Ingest into learner.replay.ReplayBuffer",

@@ -74,7 +74,7 @@ class Ingest:
         self._lag_rows = 0
         self._lag_pending: list[tuple[int, np.ndarray]] = []  # (updates, versions) per batch
         self._parsed_keys: dict[str, tuple] = {}  # key expression -> Keys.parse result
-        self._decoder = TransitionsDecoder(omit=RECORDER_ONLY)  # decode_transitions, faster
+        self.decoder = TransitionsDecoder(omit=RECORDER_ONLY)  # decode_transitions, faster
 
     def reject(self, actor_id: int | None, reason: str, detail: str) -> None:
         self.rejected += 1
@@ -101,7 +101,7 @@ class Ingest:
                 self._parsed_keys[key] = parsed
         kind, key_id = parsed
         try:
-            msg = self._decoder.decode(payload, key)
+            msg = self.decoder.decode(payload, key)
         except ProtocolError as exc:
             self.reject(key_id, "malformed", str(exc))
             return 0

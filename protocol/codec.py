@@ -64,11 +64,10 @@ def unpack(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
     if size > max_bytes:
         raise ProtocolError(f"payload: {size} bytes exceeds the limit of {max_bytes}")
     try:
-        # msgpack >= 1.0 defaults (the hot path passes only what differs): raw=False,
-        # use_list=True, strict_map_key=True (str / bytes keys), timestamp=0.
         obj = msgpack.unpackb(
-            payload, max_str_len=MAX_STR_LEN, max_bin_len=max_bytes,
-            max_array_len=MAX_ARRAY_LEN, max_map_len=MAX_MAP_LEN, max_ext_len=0)
+            payload, raw=False, use_list=True, strict_map_key=True, timestamp=0,
+            max_str_len=MAX_STR_LEN, max_bin_len=max_bytes, max_array_len=MAX_ARRAY_LEN,
+            max_map_len=MAX_MAP_LEN, max_ext_len=0)
     except Exception as exc:  # noqa: BLE001 - msgpack raises ValueError, TypeError, its own...
         raise ProtocolError(f"payload: not a valid msgpack message "
                             f"({type(exc).__name__}: {exc})") from None

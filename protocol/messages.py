@@ -9,10 +9,12 @@ is a :class:`ProtocolError` naming ``<type>.<field>``. Decoded arrays are read-o
 views of the payload (a transitions batch: of one copy of its float columns); copy them
 to modify. ``protocol/MESSAGES.md`` is the spec.
 
-Transition batches, the stream the learner ingests, have a fast path
-(:func:`_transitions_fast`) that accepts exactly what the generic rules accept, with
-fewer Python steps; whatever it does not accept goes through the generic path, which
-rejects it and names the field (``tests/test_codec.py`` checks both agree).
+Transition batches, the stream the learner ingests, have two fast paths that accept
+exactly what the generic rules accept, with fewer steps: :func:`_transitions_fast` on
+the unpacked map, and :class:`TransitionsDecoder`, which learns each actor's byte
+layout from a validated batch and then checks only what varies. Whatever a fast path
+does not accept goes through the generic path, which rejects it and names the field
+(``tests/test_codec.py`` checks that the paths agree).
 
 Usage::
 
