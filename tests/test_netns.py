@@ -163,10 +163,13 @@ def test_learner_and_actors_on_two_hosts_survive_a_link_cut(two_hosts, tmp_path,
         def received(rows: list[dict]) -> int:
             return int(newest(rows, "learner").get("transitions_received", 0))
 
+        # ... and a metrics report of each actor before the cut: the accounting below
+        # compares the actors' own counts before the cut and after the restore.
         rows = wait_rows(metrics, lambda r: newest(r, "learner").get("actor0_received", 0) > 200
                          and newest(r, "learner").get("actor1_received", 0) > 200
-                         and newest(r, "learner").get("updates", 0) > 20, 120,
-                         "training across the two hosts", hosts)
+                         and newest(r, "learner").get("updates", 0) > 20
+                         and all("transitions_sent" in newest(r, f"actor-{i}") for i in (0, 1)),
+                         120, "training across the two hosts", hosts)
         before = newest(rows, "learner")
         cut_ns = time.time_ns()
         _ip("-n", ns_b, "link", "set", veth_b, "down")
