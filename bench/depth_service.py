@@ -44,7 +44,7 @@ ratios (the two sides measured back to back). The model runs with ``--threads`` 
 JSON object. Usage::
 
     python bench/depth_service.py [--seconds 1] [--rounds 5] [--models small resnet18]
-                                  [--zenoh-mode peer|client]
+                                  [--zenoh-mode peer|client] [--spin-ms 0]
 """
 
 from __future__ import annotations
@@ -150,8 +150,8 @@ def render_frames(cfg, n: int = 8) -> np.ndarray:
     return render_depth_dataset(["eval1", "eval2"], n, cfg, seed=0, progress=False)["rgb"]
 
 
-def bench_model(name: str, seconds: float, threads: int, rounds: int,
-                zenoh_mode: str) -> dict[str, Any]:
+def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode: str,
+                spin_s: float = 0.0) -> dict[str, Any]:
     from depth_service.model import build_depth_net
     from depth_service.monodepth2_io import load_configured_model
     from depth_service.pseudo_laser import PseudoLaser
@@ -188,7 +188,7 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int,
         """k actors through a fresh service: (frames/s, median seconds of its forward
         passes that held k frames; None if none did)."""
         cfg.depth.max_batch = max_batch
-        service = DepthService(cfg, session, model)
+        service = DepthService(cfg, session, model, spin_s=spin_s)
         tag = f"{name}_service_{k}_actors" + ("" if max_batch > 1 else "_unbatched")
         passes: list[tuple[int, float]] = []  # (frames, seconds) of each forward pass
         infer = service.laser.infer
@@ -282,15 +282,19 @@ def main() -> None:
     parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                         help="session mode of the actors and the service (default: peer, "
                              "the shipped zenoh.mode; client: all through the router)")
+    parser.add_argument("--spin-ms", type=float, default=0.0,
+                        help="DepthService spin_s in ms (default 0: the shipped service; "
+                             "see DepthService)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     out: dict[str, Any] = {"torch": torch.__version__, "threads": args.threads,
                            "cpu_count": os.cpu_count(), "device": "cpu",
                            "zenoh_mode": args.zenoh_mode, "rounds": args.rounds,
-                           "seconds": args.seconds}
+                           "seconds": args.seconds, "spin_ms": args.spin_ms}
     for name in args.models:
-        out.update(bench_model(name, args.seconds, args.threads, args.rounds, args.zenoh_mode))
+        out.update(bench_model(name, args.seconds, args.threads, args.rounds, args.zenoh_mode,
+                               args.spin_ms / 1000.0))
     default = args.models[0]
     for key in [k for k in out if k.startswith("ratio_") and k.endswith(f"_{default}")]:
         out[key[: -len(default) - 1]] = out[key]

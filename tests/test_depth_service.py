@@ -225,12 +225,14 @@ def test_no_wait_for_an_actor_that_went_quiet_or_is_slow(router, sessions):
         service.close()
 
 
-def test_actors_in_step_share_batches(router, sessions):
+@pytest.mark.parametrize("spin_s", [0.0, 0.05])
+def test_actors_in_step_share_batches(router, sessions, spin_s):
     """Two actors that ask back to back: the batch waits for the second one (expected
-    within max_wait_ms), so nearly every forward pass holds both frames."""
+    within max_wait_ms), so nearly every forward pass holds both frames; the same when
+    the worker waits by spinning instead of sleeping."""
     cfg = make_config(router, max_batch=8, max_wait_ms=50.0, timeout_s=5.0)
     model = FrameDepth()
-    service = DepthService(cfg, sessions[0], model)
+    service = DepthService(cfg, sessions[0], model, spin_s=spin_s)
     start = threading.Barrier(2)
     errors: list[BaseException] = []
 
@@ -252,6 +254,8 @@ def test_actors_in_step_share_batches(router, sessions):
         assert not errors
         assert service.stats.frames == 60
         assert model.batches.count(2) >= 20, model.batches
+        assert (service.stats.spin_s > 0) == (spin_s > 0)
+        assert "spin_frac" in service.metrics()
     finally:
         service.close()
 
