@@ -214,6 +214,8 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode
             record(f"{tag}_round_trip_ms", statistics.mean(a[2] for a in answers))
             record(f"{tag}_retries", sum(a[3] for a in answers))
             record(f"{tag}_model_busy_frac", st.model_s / wall)
+            if spin_s > 0:
+                record(f"{tag}_spin_frac", st.spin_s / wall)
             # batch fill: the last metrics period (under a second) of the run
             record(f"{tag}_batch_fill_ms", service.metrics()["batch_fill_ms_mean"])
         finally:
