@@ -146,12 +146,14 @@ class DepthService:
         ident: the liveliness id (``alive/depth/<ident>``).
         spin_s: once the model is free, wait up to this long for frames predicted within
             it without sleeping (short GIL-free pauses), then sleep as usual. Off (0) by
-            default: it buys speed with CPU. On a busy shared 2-core host a forward pass
-            that follows even a 0.2 ms sleep ran ~2x slower (5.5 -> 10-13 ms for one
-            128 x 96 frame: the core went to another process and came back cold) than
-            one that follows a busy wait; with ``spin_s`` = 5 ms the service's passes
-            kept the bare model's speed there. Worth it on a host with a core to spare,
-            not where actors need every core.
+            default: it spends a core to save the wake-up. On the shared 2-core
+            development host a forward pass that follows even a 0.2 ms sleep ran ~2x
+            slower (5.5 -> 10-13 ms for one 128 x 96 frame) than one that follows a busy
+            wait, and in one interleaved A/B the service's passes ran 6.6 / 10.0 / 16.7 ms
+            (1 / 2 / 4 actors) with 5 ms of spin against 10.6 / 15.7 / 20.7 ms without;
+            but whole benchmark runs there showed no reliable gain (the spinning core is
+            the one the actors and Zenoh need), and on a training host the actors need
+            every core. For a host with cores to spare.
     """
 
     def __init__(self, cfg: RunConfig, session: zenoh.Session, model: DepthNet,
