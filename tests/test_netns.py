@@ -176,14 +176,19 @@ def test_learner_and_actors_on_two_hosts_survive_a_link_cut(two_hosts, tmp_path,
         time.sleep(cut_s)
         _ip("-n", ns_b, "link", "set", veth_b, "up")
         restored_ns = time.time_ns()
-        def resumed_rows(rows: list[dict]) -> list[dict]:
-            """Learner reports received after the restore showing new transitions (what
-            was in flight at the cut can arrive during it: that is not a resumption)."""
-            return [r for r in rows if r["component"] == "learner"
-                    and r["got_ns"] > restored_ns
-                    and r["transitions_received"] > before["transitions_received"]]
+        # What the learner counted up to the restore (published before it: in-flight
+        # batches can arrive during the cut, or reports queue and arrive late) is not a
+        # resumption; only reports published after the restore that count more are.
+        def at_restore(rows: list[dict]) -> int:
+            return max((r["transitions_received"] for r in rows if r["component"] == "learner"
+                        and r["sent_ns"] <= restored_ns), default=0)
 
-        rows = wait_rows(metrics, lambda r: received(r) > received([before]) + 400
+        def resumed_rows(rows: list[dict]) -> list[dict]:
+            return [r for r in rows if r["component"] == "learner"
+                    and r["sent_ns"] > restored_ns
+                    and r["transitions_received"] > at_restore(rows)]
+
+        rows = wait_rows(metrics, lambda r: received(r) > at_restore(r) + 400
                          and newest(r, "learner")["updates"] > before["updates"] + 40
                          and resumed_rows(r), 60, "training to resume after the cut", hosts)
         # Every actor stream is back, and the stall is over within seconds of the restore.
