@@ -42,7 +42,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -71,7 +70,7 @@ from protocol.session import (
     metrics_publisher,
     open_session,
     query_one,
-    stop_on_signals,
+    role_stop_event,
     transitions_publisher,
 )
 
@@ -526,11 +525,7 @@ def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
     limit_threads(1)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
-    stop = threading.Event()
-    if not handle_sigint:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    stop_on_signals(stop, (signal.SIGTERM, signal.SIGINT) if handle_sigint
-                    else (signal.SIGTERM,))
+    stop = role_stop_event(handle_sigint)
     session = open_session(cfg, "actor", wait_s=ROUTER_WAIT_S)
     actor = None
     try:

@@ -40,7 +40,6 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -48,20 +47,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.procs import rss_mb, terminate  # noqa: E402 (after the path)
+
 MODES = {  # name: (environment of router and subscriber, malloc_trim, shared memory)
     "shm": ({}, False, True),
     "shm+arena2": ({"MALLOC_ARENA_MAX": "2"}, False, True),
     "shm+trim": ({}, True, True),
     "noshm": ({}, False, False),
 }
-SHM_ON = "{transport: {shared_memory: {enabled: true}}}"  # zenoh's own default
-
-
-def rss_mb(pid: int) -> float:
-    text = Path(f"/proc/{pid}/status").read_text()
-    return int(re.search(r"VmRSS:\s+(\d+) kB", text).group(1)) / 1024  # type: ignore[union-attr]
-
-
 def shm_mb(pid: int) -> float:
     """Resident MB of the process's Zenoh shared-memory mappings."""
     total, in_shm = 0, False
@@ -79,27 +72,27 @@ def _trimmer(stop: threading.Event) -> None:
         libc.malloc_trim(0)
 
 
-def _config(endpoint: str, config_file: str):
+def _config(endpoint: str, shm: bool):
     from protocol.config import RunConfig
 
     cfg = RunConfig()
     cfg.zenoh.mode, cfg.zenoh.connect = "client", [endpoint]
-    cfg.zenoh.config_file = config_file
+    cfg.zenoh.shared_memory = shm  # on: zenoh's own default; zenav's default is off
     return cfg
 
 
-def serve(role: str, endpoint: str, trim: bool, config_file: str) -> None:
+def serve(role: str, endpoint: str, trim: bool, shm: bool) -> None:
     """Child: the router, or a subscriber that drains transitions like the learner."""
     import zenoh
 
     from protocol.keys import Keys
-    from protocol.session import open_session, start_router
+    from protocol.session import open_session, start_router, stop_on_signals
 
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on_signals(stop, (signal.SIGTERM,))
     if trim:
         threading.Thread(target=_trimmer, args=(stop,), daemon=True).start()
-    cfg = _config(endpoint, config_file)
+    cfg = _config(endpoint, shm)
     if role == "router":
         session = start_router([endpoint], cfg)
         print("ready", flush=True)
@@ -116,7 +109,7 @@ def serve(role: str, endpoint: str, trim: bool, config_file: str) -> None:
     session.close()
 
 
-def publish(endpoint: str, config_file: str, actor_id: int, batches: int) -> None:
+def publish(endpoint: str, shm: bool, actor_id: int, batches: int) -> None:
     """One publishing session (an actor's life): open, put ``batches`` batches, close."""
     import numpy as np
 
@@ -124,7 +117,7 @@ def publish(endpoint: str, config_file: str, actor_id: int, batches: int) -> Non
     from protocol.messages import TransitionBatch
     from protocol.session import open_session, transitions_publisher, wait_matching
 
-    cfg = _config(endpoint, config_file)
+    cfg = _config(endpoint, shm)
     rng = np.random.default_rng(actor_id)
     n = 64
     session = open_session(cfg, "actor")
@@ -149,8 +142,8 @@ def _child(args: list[str], env: dict[str, str]) -> subprocess.Popen:
 
 
 def start_server(role: str, endpoint: str, env: dict[str, str], trim: bool,
-                 config_file: str) -> subprocess.Popen:
-    proc = _child(["--serve", role, "--endpoint", endpoint, "--config-file", config_file]
+                 shm: bool) -> subprocess.Popen:
+    proc = _child(["--serve", role, "--endpoint", endpoint] + (["--shm"] if shm else [])
                   + (["--trim"] if trim else []), env)
     if proc.stdout.readline().strip() != "ready":  # type: ignore[union-attr]
         proc.kill()
@@ -167,18 +160,14 @@ def slope(ys: list[float]) -> float:
         (i - mx) ** 2 for i in range(n))
 
 
-def measure(mode: str, sessions: int, batches: int, settle_s: float, same_process: bool,
-            config_dir: Path) -> dict:
+def measure(mode: str, sessions: int, batches: int, settle_s: float,
+            same_process: bool) -> dict:
     from protocol.session import free_tcp_endpoint
 
     env, trim, shm = MODES[mode]
-    config_file = ""
-    if shm:
-        config_file = str(config_dir / "shm-on.json5")
-        Path(config_file).write_text(SHM_ON)
     endpoint = free_tcp_endpoint()
-    router = start_server("router", endpoint, env, trim, config_file)
-    sub = start_server("sub", endpoint, env, trim, config_file)
+    router = start_server("router", endpoint, env, trim, shm)
+    sub = start_server("sub", endpoint, env, trim, shm)
     procs = {"router": router, "subscriber": sub}
     series: dict[str, list[float]] = {r: [] for r in procs}
     shm_series: dict[str, list[float]] = {r: [] for r in procs}
@@ -186,10 +175,10 @@ def measure(mode: str, sessions: int, batches: int, settle_s: float, same_proces
     try:
         for k in range(sessions):
             if same_process:
-                publish(endpoint, config_file, k % 8, batches)
+                publish(endpoint, shm, k % 8, batches)
             else:
                 pub = _child(["--publish", str(k % 8), "--endpoint", endpoint,
-                              "--config-file", config_file, "--batches", str(batches)], {})
+                              "--batches", str(batches)] + (["--shm"] if shm else []), {})
                 if pub.wait(120) != 0:
                     raise SystemExit(f"publishing session {k} failed")
             time.sleep(settle_s)
@@ -198,12 +187,7 @@ def measure(mode: str, sessions: int, batches: int, settle_s: float, same_proces
                 shm_series[r].append(round(shm_mb(p.pid), 1))
     finally:
         for proc in (sub, router):
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            terminate(proc, 10)
     out: dict = {"mode": mode, "env": env, "malloc_trim": trim, "shared_memory": shm}
     for r, ys in series.items():
         half = len(ys) // 2
@@ -228,18 +212,17 @@ def main() -> None:
     ap.add_argument("--serve", choices=("router", "sub"), help=argparse.SUPPRESS)
     ap.add_argument("--publish", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
-    ap.add_argument("--config-file", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--shm", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--trim", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.serve:
-        serve(args.serve, args.endpoint, args.trim, args.config_file)
+        serve(args.serve, args.endpoint, args.trim, args.shm)
         return
     if args.publish is not None:
-        publish(args.endpoint, args.config_file, args.publish, args.batches)
+        publish(args.endpoint, args.shm, args.publish, args.batches)
         return
-    with tempfile.TemporaryDirectory(prefix="zenav-churn-") as tmp:
-        results = [measure(m, args.sessions, args.batches, args.settle_s,
-                           args.same_process, Path(tmp)) for m in args.modes.split(",")]
+    results = [measure(m, args.sessions, args.batches, args.settle_s, args.same_process)
+               for m in args.modes.split(",")]
     text = json.dumps({"sessions": args.sessions, "batches_per_session": args.batches,
                        "process_per_session": not args.same_process, "results": results},
                       indent=1)

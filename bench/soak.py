@@ -51,6 +51,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.procs import rss_mb, terminate
 from protocol.config import load_config
 from protocol.keys import Keys
 from protocol.messages import ProtocolError, decode_metrics, decode_transitions
@@ -60,16 +61,6 @@ from protocol.session import free_tcp_endpoint, open_session
 STARTED = re.compile(r"zenav\.up: (\S+) started \(pid (\d+)\)")
 SOAK_SETTINGS = ["learner.checkpoint_every_s=20"]  # a learner kill loses at most 20 s
 SETTLE_S = 15.0  # after start-up, before the "before" window: warm-up transients
-
-
-def rss_mb(pid: int) -> float | None:
-    """Resident set size of ``pid`` in MB (``VmRSS``), None if it is gone."""
-    try:
-        text = Path(f"/proc/{pid}/status").read_text()
-    except (FileNotFoundError, ProcessLookupError, PermissionError):
-        return None
-    m = re.search(r"VmRSS:\s+(\d+) kB", text)
-    return int(m.group(1)) / 1024 if m else None
 
 
 class Watch:
@@ -354,13 +345,7 @@ def main() -> None:
             "zenav_up_alive_at_end": up.poll() is None,
         })
     finally:
-        if up.poll() is None:
-            up.send_signal(signal.SIGTERM)
-        try:
-            up.wait(180)
-        except subprocess.TimeoutExpired:
-            up.kill()
-            up.wait()
+        terminate(up, 180)
         stop.set()
         sampler.join(5)
         watch.close()

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import signal
 import threading
 import time
 from collections import Counter, deque
@@ -64,7 +63,7 @@ from protocol.messages import (
     ProtocolError,
     decode_depth_request,
 )
-from protocol.session import declare_alive, metrics_publisher
+from protocol.session import declare_alive, metrics_publisher, role_stop_event
 
 log = logging.getLogger("zenav.depth")
 
@@ -464,9 +463,7 @@ def run_depth_service(config_toml: str, handle_sigint: bool = False) -> None:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, (lambda *_: stop.set()) if handle_sigint else signal.SIG_IGN)
+    stop = role_stop_event(handle_sigint)
     torch.set_num_threads(cfg.depth.threads)
     model = load_configured_model(cfg.depth)
     session = open_session(cfg, "depth")

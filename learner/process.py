@@ -40,7 +40,6 @@ import contextlib
 import json
 import logging
 import os
-import signal
 import threading
 import time
 from pathlib import Path
@@ -390,15 +389,11 @@ class Learner:
 def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False) -> None:
     """Spawn target: run the learner until SIGTERM (and Ctrl-C when standalone)."""
     from protocol.config import config_from_toml
-    from protocol.session import open_session, stop_on_signals
+    from protocol.session import open_session, role_stop_event
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
-    stop = threading.Event()
-    if not handle_sigint:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    stop_on_signals(stop, (signal.SIGTERM, signal.SIGINT) if handle_sigint
-                    else (signal.SIGTERM,))
+    stop = role_stop_event(handle_sigint)
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     session = open_session(cfg, "learner", wait_s=ROUTER_WAIT_S)
     learner = None

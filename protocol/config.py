@@ -51,6 +51,9 @@ class ZenohSection:
     listen: list[str] = _f([], "endpoints the router listens on (zenav up: loopback)")
     multicast_scouting: bool = _f(False, "multicast discovery; off so nothing leaves the host")
     config_file: str = _f("", "optional zenoh JSON5 config merged first (TLS, ACL)")
+    shared_memory: bool = _f(False, "Zenoh shared memory between processes of one host; "
+                             "off: zenoh 1.10 keeps each gone publisher's 16 MiB pool "
+                             "mapped in its subscribers (bench/session_churn.py)")
 
 
 @dataclass

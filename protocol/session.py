@@ -47,7 +47,6 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -130,6 +129,18 @@ def stop_on_signals(stop: threading.Event, signals: tuple[int, ...]) -> dict[int
     return {s: signal.signal(s, handler) for s in signals}
 
 
+def role_stop_event(handle_sigint: bool) -> threading.Event:
+    """The stop event of a role's process, set by SIGTERM, and by Ctrl-C when the role
+    runs alone (``handle_sigint``). Under a launcher SIGINT is ignored: on Ctrl-C the
+    launcher stops its children with SIGTERM, in order, so each can flush first."""
+    stop = threading.Event()
+    if not handle_sigint:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    stop_on_signals(stop, (signal.SIGTERM, signal.SIGINT) if handle_sigint
+                    else (signal.SIGTERM,))
+    return stop
+
+
 def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
                  listen: list[str] | None = None) -> zenoh.Config:
     """The Zenoh configuration of one process of ``role`` (``router``, ``learner``,
@@ -141,12 +152,12 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     config file), listen endpoints (``listen``, else for the router ``zenoh.listen``, the
     config file's or :data:`DEFAULT_ROUTER_ENDPOINT`; for a peer loopback when it only
     connects to this host), multicast scouting (``zenoh.multicast_scouting``, off by
-    default), Zenoh shared memory off unless the file mentions ``shared_memory`` and,
+    default), Zenoh shared memory (``zenoh.shared_memory``, off by default) and,
     for clients and peers, :data:`CONNECT_RETRY` unless the file has one.
 
-    Shared memory is off because zenoh 1.10's transport optimisation puts every payload
-    over 3 KB between processes of one host through a 16 MiB ``/dev/shm`` pool per
-    publishing process, and the router and the subscribers keep each such pool mapped
+    Shared memory is off by default because zenoh 1.10's transport optimisation puts
+    every payload over 3 KB between processes of one host through a 16 MiB ``/dev/shm``
+    pool per publishing process, and the router and the subscribers keep each such pool mapped
     after its process is gone: about 17 MB more resident memory in both for every
     actor (re)start (bench/session_churn.py). Loopback TCP carries the same traffic.
     """
@@ -176,20 +187,8 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
-    if not _file_sets_shared_memory(z.config_file):
-        conf.insert_json5("transport/shared_memory/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(z.shared_memory))
     return conf
-
-
-def _file_sets_shared_memory(path: str) -> bool:
-    """True when the zenoh config file says anything about ``shared_memory`` (then it
-    decides); else zenav turns Zenoh's shared memory off (see :func:`zenoh_config`)."""
-    if not path:
-        return False
-    try:
-        return "shared_memory" in Path(path).read_text(errors="replace")
-    except OSError:
-        return False
 
 
 def open_session(cfg: RunConfig | ZenohSection, role: str,

@@ -410,20 +410,18 @@ def test_first_id_auto_is_stable_per_host_and_avoids_live_ids(router):
 
 # -- memory ---------------------------------------------------------------------------------------
 
-def test_zenoh_shared_memory_is_off_unless_the_config_file_says(tmp_path):
+def test_zenoh_shared_memory_is_off_unless_configured():
     """zenoh 1.10 sends payloads over 3 KB between processes of one host through a
     16 MiB shared-memory pool per publisher, which the router and the subscribers keep
     mapped after the publisher is gone (~17 MB each per actor restart): zenav turns it
-    off, unless the user's zenoh config file decides."""
+    off unless ``zenoh.shared_memory`` is set."""
     from protocol.config import RunConfig
     from protocol.session import zenoh_config
 
     cfg = RunConfig()
     for role in ("router", "learner", "actor"):
         assert zenoh_config(cfg, role).get_json("transport/shared_memory/enabled") == "false"
-    own = tmp_path / "zenoh.json5"
-    own.write_text("{transport: {shared_memory: {enabled: true}}}")
-    cfg.zenoh.config_file = str(own)
+    cfg.zenoh.shared_memory = True
     assert zenoh_config(cfg, "actor").get_json("transport/shared_memory/enabled") == "true"
 
 

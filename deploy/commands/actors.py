@@ -77,7 +77,7 @@ def claim_first_id(session, cfg, count: int, hostname: str | None = None):
 def run(args: argparse.Namespace) -> int:
     from actors.process import limit_threads, run_actor
     from deploy.supervisor import Supervisor
-    from protocol.session import ROUTER_WAIT_S, open_session
+    from protocol.session import ROUTER_WAIT_S, open_session, stop_on_signals
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)
@@ -98,8 +98,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"zenav actors: --first-id must be an integer or 'auto', "
                              f"got {args.first_id!r}") from None
     stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
+    stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
     limit_threads(1)
     toml = cfg.to_toml()
     ids = range(cfg.actors.first_id, cfg.actors.first_id + cfg.actors.count)

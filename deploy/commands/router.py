@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from protocol.session import start_router, zenoh_config
+    from protocol.session import start_router, stop_on_signals, zenoh_config
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)
@@ -31,8 +31,7 @@ def run(args: argparse.Namespace) -> int:
     endpoints = json.loads(conf.get_json("listen/endpoints"))
     acl = json.loads(conf.get_json("access_control/enabled"))
     stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
+    stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
     router = start_router(listen, cfg)
     log.info("router %s listening on %s, access control %s (Ctrl-C to stop)",
              router.info.zid(), ", ".join(endpoints), "on" if acl else "off")

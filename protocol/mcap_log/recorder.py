@@ -54,7 +54,7 @@ from protocol.mcap_log.writer import RECORDER_METADATA, LogWriter, WriteStats
 from protocol.messages import (
     DepthRequest, EpisodeStats, Message, Metrics, TransitionBatch, decode,
 )
-from protocol.session import declare_alive, declare_publisher, open_session
+from protocol.session import declare_alive, declare_publisher, open_session, stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -303,8 +303,7 @@ def record_until_stopped(cfg: RunConfig, out_path: str | Path, listen: list[str]
     ``listen``: endpoints of the recorder's own session; ``progress(elapsed_s, stats)``
     is called every ``progress_every_s`` seconds."""
     stop = threading.Event()
-    handler = lambda *_: stop.set()  # noqa: E731
-    previous = {sig: signal.signal(sig, handler) for sig in stop_signals}
+    previous = stop_on_signals(stop, stop_signals)
     session = open_session(cfg, "recorder", listen)
     try:
         recorder = Recorder(cfg, out_path, session=session).start()

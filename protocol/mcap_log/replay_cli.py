@@ -11,7 +11,7 @@ from protocol.mcap_log.cli_common import (
     add_config_arguments, add_zenoh_arguments, config_from_args, damage_exit_code,
 )
 from protocol.mcap_log.replay import replay
-from protocol.session import open_session
+from protocol.session import open_session, stop_on_signals
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.max and not args.rate > 0:
         raise SystemExit(f"zenav replay: --rate must be > 0, got {args.rate}")
     stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    previous = stop_on_signals(stop, (signal.SIGTERM,))
     session = open_session(cfg, "replay", args.listen or None)
     try:
         report = replay(args.file, cfg, None if args.max else args.rate, args.topic or None,
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         return 130
     finally:
         session.close()
-        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGTERM, previous[signal.SIGTERM])
     print(report.read.describe())
     if report.subscriber_matched is False:
         print(f"zenav replay: warning: no transitions subscriber matched within {args.wait} s;"
