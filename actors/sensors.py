@@ -34,6 +34,24 @@ def laser_angles(n: int, fov_deg: float) -> np.ndarray:
     return np.linspace(-half, half, n)
 
 
+def sector_ray_angles(angles: np.ndarray, rays_per_beam: int, fov_deg: float) -> np.ndarray:
+    """Ray angles (rad, shape (n * k,), beam by beam) for beams that each report the
+    minimum over ``k = rays_per_beam`` rays spread evenly across the beam's sector: half
+    the spacing to either neighbour, kept inside the field of view. ``k = 1``: the beam
+    angles themselves. Thin obstacles (a door jamb's end) between 20-degree beams are
+    then seen by the beam whose sector they fall in."""
+    angles = np.asarray(angles, dtype=np.float64)
+    if rays_per_beam == 1 or len(angles) < 2:
+        return angles.copy()
+    half_gap = (angles[1] - angles[0]) / 2.0
+    offsets = np.linspace(-half_gap, half_gap, rays_per_beam)
+    rays = angles[:, None] + offsets[None, :]
+    if fov_deg < 360.0:
+        half = math.radians(fov_deg) / 2.0
+        rays = np.clip(rays, -half, half)
+    return rays.reshape(-1)
+
+
 def cast_rays(client, origins: np.ndarray, directions: np.ndarray, range_min: float,
               range_max: float, parent: int = -1) -> np.ndarray:
     """Ranges (float32, metres, shape (n,)) along rays from ``origins`` (n, 3) in unit
@@ -51,19 +69,27 @@ class Laser:
     """A planar laser scanner fixed to a body (like the Burger's LDS-01).
 
     The rays are given once, in the body's centre-of-mass frame, so that a scan costs a
-    single ``rayTestBatch`` call and no per-step geometry in Python.
+    single ``rayTestBatch`` call and no per-step geometry in Python. ``ray_angles``
+    (default: ``angles``, one ray per beam) holds ``k`` rays per beam, beam by beam
+    (:func:`sector_ray_angles`); each beam then reports the minimum of its rays.
     """
 
     def __init__(self, client, body: int, mount_com: tuple[float, float, float],
-                 angles: np.ndarray, range_min: float, range_max: float, noise_std: float = 0.0):
+                 angles: np.ndarray, range_min: float, range_max: float, noise_std: float = 0.0,
+                 ray_angles: np.ndarray | None = None):
         self.angles = np.asarray(angles, dtype=np.float64)
+        self.ray_angles = (self.angles.copy() if ray_angles is None
+                           else np.asarray(ray_angles, dtype=np.float64))
         self.range_min, self.range_max, self.noise_std = range_min, range_max, noise_std
-        n = len(self.angles)
-        origins = np.tile(np.asarray(mount_com, dtype=np.float64), (n, 1))
-        dirs = np.stack([np.cos(self.angles), np.sin(self.angles), np.zeros(n)], axis=1)
+        n, m = len(self.angles), len(self.ray_angles)
+        if m % n:
+            raise ValueError(f"{m} ray angles do not divide into {n} beams")
+        self.rays_per_beam = m // n
+        origins = np.tile(np.asarray(mount_com, dtype=np.float64), (m, 1))
+        dirs = np.stack([np.cos(self.ray_angles), np.sin(self.ray_angles), np.zeros(m)], axis=1)
         self._from = origins.tolist()
         self._to = (origins + dirs * range_max).tolist()
-        self._body, self._n = body, n
+        self._body, self._n, self._m = body, n, m
         self._ray = functools.partial(p.rayTestBatch, self._from, self._to,
                                       parentObjectUniqueId=body, parentLinkIndex=-1,
                                       collisionFilterMask=RAY_HIT_MASK,
@@ -73,7 +99,9 @@ class Laser:
     def scan(self, rng: np.random.Generator | None = None) -> np.ndarray:
         """One scan: float32 ranges (n,), metres, right to left, clipped to
         [range_min, range_max]; Gaussian noise of ``noise_std`` added when rng is given."""
-        r = np.fromiter((h[2] for h in self._ray()), dtype=np.float32, count=self._n)
+        r = np.fromiter((h[2] for h in self._ray()), dtype=np.float32, count=self._m)
+        if self.rays_per_beam > 1:  # each beam: the nearest hit of its sector's rays
+            r = r.reshape(self._n, self.rays_per_beam).min(axis=1)
         r *= self._hi  # hit fraction of a ray range_max long: already <= range_max
         if self.noise_std > 0.0 and rng is not None:
             r += rng.normal(0.0, self.noise_std, self._n).astype(np.float32)

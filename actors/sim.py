@@ -24,7 +24,7 @@ from actors.meshes import box_mesh, cylinder_mesh, floor_mesh
 from actors.robot import (CAMERA_MOUNT_M, FLOOR, FLOOR_MASK, LASER_MOUNT_M, OBSTACLE,
                           OBSTACLE_MASK, Burger)
 from actors.scenario import Box, Cylinder, Scenario
-from actors.sensors import Camera, Laser, Lighting, cast_rays, laser_angles
+from actors.sensors import Camera, Laser, Lighting, cast_rays, laser_angles, sector_ray_angles
 from actors.textures import TEXTURE_NAMES, load_texture, make_pattern
 from protocol.camera import beam_angles
 from protocol.config import ConfigError, EnvSection
@@ -100,10 +100,11 @@ class NavWorld:
         s = scenario.start
         self.robot = Burger(c, s.x, s.y, s.yaw)
         com = c.getDynamicsInfo(self.robot.body, -1)[3]
+        angles = laser_angles(cfg.n_beams, cfg.fov_deg)
         self.laser = Laser(c, self.robot.body,
                            tuple(m - o for m, o in zip(LASER_MOUNT_M, com)),
-                           laser_angles(cfg.n_beams, cfg.fov_deg), cfg.range_min_m,
-                           cfg.range_max_m, cfg.laser_noise_std_m)
+                           angles, cfg.range_min_m, cfg.range_max_m, cfg.laser_noise_std_m,
+                           sector_ray_angles(angles, cfg.laser_rays_per_beam, cfg.fov_deg))
         self.camera = Camera(c, cfg.camera_width, cfg.camera_height, cfg.camera_hfov_deg)
         self._step = functools.partial(p.stepSimulation, physicsClientId=c._client)
         self.default_appearance()
@@ -239,8 +240,9 @@ class NavWorld:
         """Noise-free laser scan of a robot standing at (x, y, yaw)."""
         mx, my, mz = LASER_MOUNT_M
         c, s = math.cos(yaw), math.sin(yaw)
-        return self.ranges_at(x + c * mx - s * my, y + s * mx + c * my, mz, yaw,
-                              self.laser.angles)
+        rays = self.ranges_at(x + c * mx - s * my, y + s * mx + c * my, mz, yaw,
+                              self.laser.ray_angles)
+        return rays.reshape(len(self.laser.angles), -1).min(axis=1)
 
     def camera_beam_ranges(self, x: float, y: float, yaw: float) -> np.ndarray:
         """True ranges along the camera's pseudo-laser beams (``protocol.camera``), cast

@@ -17,7 +17,11 @@ not depend on them):
 - ``<model>_service_4_actors_unbatched_frames_per_s``: the same with max_batch = 1;
 - ``*_forward_ms``: one forward pass of k frames, bare and inside the service (the
   median of its passes that held all k), to tell transport gaps from a slower model
-  (machine contention) in the overhead;
+  (machine contention) in the overhead; ``<model>_bare_b<k>_after_idle_forward_ms``:
+  the bare pass when the thread slept 0.5 ms before it (shorter than any round trip),
+  as every pass of a service that waits for its askers starts: on a host whose idle
+  cores wake slowly (a shared VM) this alone is slower than the back-to-back figure,
+  which no service can then reach;
 - ``<model>_reference_b<k>_frames_per_s``: what the ratio divides by, the model's batched
   throughput: the faster of the bare figure and k / the in-service forward pass. On a
   quiet host they agree; on a busy shared one the scheduler throttles the bare loop (a
@@ -69,6 +73,7 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 ACTOR_COUNTS = (1, 2, 4)
 SIZES = {"small": (96, 128), "resnet18": (192, 640)}  # (H, W) of the camera frames
 WARMUP_S = 0.7
+IDLE_S = 0.0005  # bare passes "after idle": sleep this long first (under a round trip)
 
 
 def actor_process(cfg_toml: str, actor_id: int, frames: np.ndarray, commands: mp.Queue,
@@ -116,16 +121,21 @@ def actor_process(cfg_toml: str, actor_id: int, frames: np.ndarray, commands: mp
         session.close()
 
 
-def bare_frames_per_s(laser, frames: np.ndarray, batch: int, seconds: float) -> float:
+def bare_frames_per_s(laser, frames: np.ndarray, batch: int, seconds: float,
+                      idle_s: float = 0.0) -> float:
     """PseudoLaser alone on batches of ``batch`` frames, called back to back for
     ``seconds``: ``batch`` / the median call's time (the model's batched throughput; the
     median leaves out calls that other processes preempted, so it is never slower than
-    the mean)."""
+    the mean). With ``idle_s`` > 0 the thread sleeps that long before each call (not
+    counted): the call then starts on an idle core, as every pass of a service that
+    waits for its askers does."""
     x = frames[np.arange(batch) % len(frames)]
     laser(x)
     times: list[float] = []
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds or len(times) < 5:
+        if idle_s > 0:
+            time.sleep(idle_s)
         t = time.perf_counter()
         laser(x)
         times.append(time.perf_counter() - t)
@@ -243,6 +253,8 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode
                 bare = bare_frames_per_s(laser, frames, k, bare_window)
                 record(f"{name}_bare_b{k}_frames_per_s", bare)
                 record(f"{name}_bare_b{k}_forward_ms", 1000 * k / bare)
+                after_idle = bare_frames_per_s(laser, frames, k, bare_window / 2, IDLE_S)
+                record(f"{name}_bare_b{k}_after_idle_forward_ms", 1000 * k / after_idle)
                 fps, forward_s = through_service(k, 8)
                 # the model's speed: the faster of the loop above and the same model's
                 # own k-frame passes inside the service (a reference never slower

@@ -63,6 +63,9 @@ class EnvSection:
     n_beams: int = _f(10, "ranges in the observation (paper: 10)", min=1, max=360)
     fov_deg: float = _f(180.0, "laser field of view, degrees (Tai et al.: -90..+90)",
                         min=1.0, max=360.0)
+    laser_rays_per_beam: int = _f(1, "rays per laser beam, spread over its sector; each "
+                                  "range is their minimum (sees thin obstacles between "
+                                  "beams); paper: 1", min=1, max=32)
     range_min_m: float = _f(0.12, "laser minimum range (LDS-01)", min=0.0)
     range_max_m: float = _f(3.5, "laser maximum range (LDS-01)", min=0.1, max=100.0)
     laser_noise_std_m: float = _f(0.0, "Gaussian noise added to each range", min=0.0)

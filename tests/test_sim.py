@@ -232,3 +232,31 @@ def test_obstacles_are_built_where_the_scenario_says(world):
             b = d[0] * ox + d[1] * y
             expected = -b - math.sqrt(b * b - (ox * ox + y * y - 0.25 ** 2))
             assert ranges[i] == pytest.approx(expected, abs=0.01)
+
+
+def test_sector_rays_see_a_thin_pole_between_two_beams():
+    """10 beams over 180 degrees are 20 degrees apart: a 3 cm pole 1 m straight ahead
+    falls between the -10 and +10 degree beams. With ``env.laser_rays_per_beam = 5``
+    each beam is the minimum over its sector and both beams next to it see the pole."""
+    from actors.sensors import sector_ray_angles
+
+    rays = sector_ray_angles(np.radians([-90.0, 0.0, 90.0]), 3, 180.0)
+    assert np.degrees(rays) == pytest.approx([-90, -90, -45, -45, 0, 45, 45, 90, 90])
+    scn = parse_scenario(room(cylinders=[{"center": [1.0, 0.0], "radius_m": 0.03,
+                                          "height_m": 0.5}]), "pole-room")
+    seen = {}
+    for k in (1, 5):
+        cfg = RunConfig().env
+        cfg.laser_rays_per_beam = k
+        with NavWorld(scn, cfg) as w:
+            w.reset(0.0, 0.0, 0.0)
+            settle(w)
+            seen[k] = w.scan()
+            assert w.laser_at(*w.pose()) == pytest.approx(seen[k], abs=2e-3)
+            assert len(w.laser.ray_angles) == 10 * k
+    pole = 1.0 - 0.03 - LASER_MOUNT_M[0]  # laser to the pole's near face
+    assert seen[1][4] > 1.5 and seen[1][5] > 1.5  # both rays pass beside it
+    assert seen[5][4] == pytest.approx(pole, abs=0.02)
+    assert seen[5][5] == pytest.approx(pole, abs=0.02)
+    # away from the pole a sector is no nearer than its beam by more than the walls' slant
+    assert np.all(seen[5] <= seen[1] + 1e-3)
