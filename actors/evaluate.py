@@ -95,28 +95,37 @@ def run_once(env, policy: ExportedPolicy, seed: int) -> RunResult:
 def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
              depth_backend: Any = None, seed: int = 0, progress: bool = False
              ) -> tuple[dict[str, Any], list[RunResult]]:
-    """``runs`` runs of ``policy`` on ``world``; returns the JSON report and the runs."""
+    """``runs`` runs of ``policy`` on ``world`` (``"rooms"``: a new validation layout
+    per run, :func:`validation_route`); returns the JSON report and the runs."""
     from actors.env import NavEnv
 
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
-    if world == VALIDATION_WORLD:
-        return _validate(policy, runs, cfg, depth_backend, seed, progress)
-    env = NavEnv(world=world, obs=cfg.env.obs, config=cfg, depth_backend=depth_backend)
+
+    def make_env(w: Any) -> NavEnv:
+        return NavEnv(world=w, obs=cfg.env.obs, config=cfg, depth_backend=depth_backend)
+
+    fixed = None if world == VALIDATION_WORLD else make_env(world)
     try:
-        if not env.scenario.is_evaluation:
+        if fixed is not None and not fixed.scenario.is_evaluation:
             raise ValueError(f"world {world!r} has no destination route; evaluation needs "
                              f"an evaluation world (eval1, eval2 or a file with [route])")
-        if policy.obs_dim != env.observation_space.shape[0]:
-            raise PolicyError(f"policy expects {policy.obs_dim} observations, the env gives "
-                              f"{env.observation_space.shape[0]}")
         results = []
         for i in range(runs):
-            results.append(run_once(env, policy, seed + i))
+            env = fixed if fixed is not None else make_env(validation_route(seed + i))
+            try:
+                if policy.obs_dim != env.observation_space.shape[0]:
+                    raise PolicyError(f"policy expects {policy.obs_dim} observations, the "
+                                      f"env gives {env.observation_space.shape[0]}")
+                results.append(run_once(env, policy, seed + i))
+            finally:
+                if env is not fixed:
+                    env.close()
             if progress:
                 _print_run(results[-1], i, runs)
     finally:
-        env.close()
+        if fixed is not None:
+            fixed.close()
     return report(results, world, policy, cfg), results
 
 
@@ -131,26 +140,6 @@ def validation_route(seed: int):
     from actors.layouts import room_route
 
     return room_route(np.random.default_rng([VALIDATION_SEED, seed]))
-
-
-def _validate(policy: ExportedPolicy, runs: int, cfg: RunConfig, depth_backend: Any,
-              seed: int, progress: bool) -> tuple[dict[str, Any], list[RunResult]]:
-    from actors.env import NavEnv
-
-    results = []
-    for i in range(runs):
-        env = NavEnv(world=validation_route(seed + i), obs=cfg.env.obs, config=cfg,
-                     depth_backend=depth_backend)
-        try:
-            if policy.obs_dim != env.observation_space.shape[0]:
-                raise PolicyError(f"policy expects {policy.obs_dim} observations, the env "
-                                  f"gives {env.observation_space.shape[0]}")
-            results.append(run_once(env, policy, seed + i))
-        finally:
-            env.close()
-        if progress:
-            _print_run(results[-1], i, runs)
-    return report(results, VALIDATION_WORLD, policy, cfg), results
 
 
 def report(results: list[RunResult], world: str, policy: ExportedPolicy,

@@ -327,6 +327,8 @@ class Actor:
         The learner itself always drains, so delivery receipts stay prompt."""
         if not (self.cfg.actors.max_in_flight or self.cfg.learner.max_behind):
             return
+        if not (self.stats.learner_alive and not stop.is_set() and self._held()):
+            return  # the common case, every step: no waiting, no set-up
         t0 = last_log = time.monotonic()
         waited = False
         while True:
@@ -503,6 +505,8 @@ class Actor:
             with contextlib.suppress(Exception):
                 if thing is not None:
                     thing.undeclare()
+        if self.depth is not None:
+            self.depth.close()
         self.env.close()
 
 

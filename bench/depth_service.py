@@ -278,9 +278,7 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode
     out: dict[str, Any] = {f"{name}_input": f"{model.width}x{model.height}",
                            f"{name}_frame": f"{w}x{h}"}
     out.update({key: round(statistics.median(v), 3 if key.startswith("ratio_") else 2)
-                for key, v in samples.items() if not key.startswith("ratio_")})
-    out.update({key: round(statistics.median(v), 3)
-                for key, v in samples.items() if key.startswith("ratio_")})
+                for key, v in samples.items()})
     return out
 
 

@@ -183,7 +183,10 @@ def measure(mode: str, sessions: int, batches: int, settle_s: float,
                     raise SystemExit(f"publishing session {k} failed")
             time.sleep(settle_s)
             for r, p in procs.items():
-                series[r].append(round(rss_mb(p.pid), 1))
+                if p.poll() is not None or (rss := rss_mb(p.pid)) is None:
+                    raise SystemExit(f"the {r} died (exit code {p.poll()}) after "
+                                     f"{k + 1} publishing sessions")
+                series[r].append(round(rss, 1))
                 shm_series[r].append(round(shm_mb(p.pid), 1))
     finally:
         for proc in (sub, router):

@@ -171,7 +171,12 @@ def load_checkpoint(path: str | Path, agent: Agent, buffer: ReplayBuffer | None 
     observation / action spec or network shape differs from ``agent``'s.
     """
     path = Path(path)
-    state = _read(path, agent.device)
+    return _restore(path, _read(path, agent.device), agent, buffer, restore_rng)
+
+
+def _restore(path: Path, state: dict[str, Any], agent: Agent, buffer: ReplayBuffer | None,
+             restore_rng: bool) -> dict[str, Any]:
+    """:func:`load_checkpoint` on a checkpoint already read."""
     _check_spec(path, state["spec"], agent.spec())
     agent.load_state_dict(state["agent"])
     replay_restored = False
@@ -218,5 +223,6 @@ def policy_from_checkpoint(path: str | Path) -> tuple[ExportedPolicy, RunConfig]
         raise CheckpointError(str(exc)) from None
     spec = state["spec"]
     agent = make_agent(cfg, int(spec["obs_dim"]), int(spec["act_dim"]), device="cpu")
-    load_checkpoint(path, agent, restore_rng=False)
-    return agent.export_policy(cfg.hash(), version=agent.updates), cfg
+    _restore(path, state, agent, None, restore_rng=False)
+    # the hash of the run as it was trained (today's defaults may have new keys)
+    return agent.export_policy(state["config_hash"], version=agent.updates), cfg

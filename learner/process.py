@@ -212,9 +212,14 @@ class Learner:
 
     # -- updates and weights ------------------------------------------------------------
 
+    def _warmup_target(self) -> int:
+        """Transitions in the buffer before the first update (the warm-up, and a batch)."""
+        lc = self.cfg.learner
+        return max(lc.warmup_steps, lc.batch_size, 1)
+
     def owed_updates(self) -> int:
         lc = self.cfg.learner
-        if len(self.buffer) < max(lc.warmup_steps, lc.batch_size, 1):
+        if len(self.buffer) < self._warmup_target():
             return 0
         allowed = int(lc.utd_ratio * (self.buffer.total_added - lc.warmup_steps))
         return max(0, allowed - self.agent.updates)
@@ -227,9 +232,8 @@ class Learner:
         lc = self.cfg.learner
         if lc.max_behind <= 0 or lc.utd_ratio <= 0:
             return -1
-        start = max(lc.warmup_steps, lc.batch_size, 1)
-        if len(self.buffer) < start:
-            return start - len(self.buffer) + int(lc.max_behind / lc.utd_ratio)
+        if len(self.buffer) < self._warmup_target():
+            return self.credit_budget()
         limit = lc.warmup_steps + (lc.max_behind + self.agent.updates) / lc.utd_ratio
         return max(0, int(limit) - self.buffer.total_added)
 
@@ -237,8 +241,8 @@ class Learner:
         """The headroom of a learner that owes nothing: ``max_behind / utd_ratio``
         (plus what is left of the warm-up); the actors' shares are capped at 1/N of it."""
         lc = self.cfg.learner
-        start = max(lc.warmup_steps, lc.batch_size, 1)
-        return max(0, start - len(self.buffer)) + int(lc.max_behind / max(lc.utd_ratio, 1e-9))
+        return (max(0, self._warmup_target() - len(self.buffer))
+                + int(lc.max_behind / max(lc.utd_ratio, 1e-9)))
 
     def update(self, n: int) -> None:
         lc = self.cfg.learner

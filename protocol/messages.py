@@ -369,16 +369,6 @@ def _transitions_fast(wire: dict[str, Any]) -> TransitionBatch | None:
             and len(ob) == len(xb) == 4 * k_obs and len(ab) == 4 * k_act
             and len(rb) == 4 * n and len(tb) == len(ub) == n and len(pb) == 8 * n):
         return None
-    # Values: floats finite, bools 0 / 1, policy versions >= NO_POLICY (-1). A version
-    # is negative iff its last (most significant) byte is >= 0x80: only when one is, the
-    # exact min runs.
-    floats = np.frombuffer(ob + ab + rb + xb, _F4)  # one copy, one check
-    flags = tb + ub
-    if not (all_finite(floats) and bool_bytes_ok(flags)):
-        return None
-    versions = np.frombuffer(pb, _I8)
-    if not pb[7::8].isascii() and versions.min() < NO_POLICY:
-        return None
     pose = wire.get("pose")
     if pose is not None:
         if (raw := _raw_array(pose, "<f4", 4, 2)) is None or raw[0] != [n, 3]:
@@ -396,8 +386,28 @@ def _transitions_fast(wire: dict[str, Any]) -> TransitionBatch | None:
         if not all_finite(ranges) or ranges.min() < 0.0:
             return None
         ranges = ranges.reshape(raw[0])
+    return _batch_from_columns(actor_id, seq, first_step, sent, pb, ob, ab, rb, xb, tb, ub,
+                               n, obs_dim, act_dim, pose, ranges)
+
+
+def _batch_from_columns(actor_id: int, seq: int, first_step: int, sent: int, pv: bytes,
+                        o: bytes, a: bytes, r: bytes, x: bytes, t: bytes, u: bytes, n: int,
+                        obs_dim: int, act_dim: int, pose: np.ndarray | None = None,
+                        ranges: np.ndarray | None = None) -> TransitionBatch | None:
+    """The batch built on the columns' raw data (sizes already checked) without copying
+    them but once, or None when a value fails: floats finite, bools 0 / 1, policy
+    versions >= NO_POLICY (-1). A version is negative iff its last (most significant)
+    byte is >= 0x80: only when one is, the exact min runs. Both fast decode paths."""
+    floats = np.frombuffer(b"".join((o, a, r, x)), _F4)  # one copy, one check
+    flags = t + u
+    if not (all_finite(floats) and bool_bytes_ok(flags)):
+        return None
+    versions = np.frombuffer(pv, _I8)
+    if not pv[7::8].isascii() and versions.min() < NO_POLICY:
+        return None
     bools = np.frombuffer(flags, _B1)
-    k_rew = k_obs + k_act
+    k_obs = n * obs_dim
+    k_rew = k_obs + n * act_dim
     msg = object.__new__(TransitionBatch)
     msg.__dict__ = {
         "actor_id": actor_id, "seq": seq, "first_step": first_step,
@@ -653,8 +663,7 @@ def decode_transitions(payload: bytes | bytearray | memoryview,
         return _decode_as(TransitionBatch, payload, max_bytes)  # raises the usual error
     for name in omit:
         wire.pop(name, None)
-    msg = _transitions_fast(wire)
-    return msg if msg is not None else TransitionBatch.from_wire(wire)  # which raises
+    return TransitionBatch.from_wire(wire)
 
 
 _VARYING_INTS = ("seq", "first_step", "sent_time_ns")
@@ -737,9 +746,7 @@ class TransitionsDecoder:
         order = list(wire.items()) if learn else None
         for name in self.omit:
             wire.pop(name, None)
-        msg = _transitions_fast(wire)
-        if msg is None:
-            return TransitionBatch.from_wire(wire)  # which raises
+        msg = TransitionBatch.from_wire(wire)  # raises when not valid
         if order is not None and (layout := _learn_layout(payload, order, msg)) is not None:
             if self._count >= self.max_layouts:
                 self._layouts.clear()
@@ -822,27 +829,9 @@ def _match_layout(layout: _BatchLayout, q: bytes) -> TransitionBatch | None:
     for i in layout.fixints:
         if slots[i] >= 0x80:  # not a positive fixint: another msgpack type
             return None
-    pv, o, a, r, x, t, u = layout.columns(slots)
-    floats = np.frombuffer(b"".join((o, a, r, x)), _F4)  # one copy, one check
-    flags = t + u
-    if (np.count_nonzero(np.isfinite(floats)) != floats.size  # codec.all_finite
-            or flags.translate(None, b"\x00\x01")):  # codec.bool_bytes_ok
-        return None
-    versions = np.frombuffer(pv, _I8)
-    if not pv[7::8].isascii() and versions.min() < NO_POLICY:
-        return None
-    n, obs_dim, act_dim = layout.n, layout.obs_dim, layout.act_dim
-    bools = np.frombuffer(flags, _B1)
-    k_obs = n * obs_dim
-    k_rew = k_obs + n * act_dim
-    msg = object.__new__(TransitionBatch)
-    msg.__dict__ = {
-        "actor_id": layout.actor_id, "seq": seq, "first_step": first_step,
-        "policy_version": versions, "obs": floats[:k_obs].reshape(n, obs_dim),
-        "action": floats[k_obs:k_rew].reshape(n, act_dim), "reward": floats[k_rew:k_rew + n],
-        "next_obs": floats[k_rew + n:].reshape(n, obs_dim), "terminated": bools[:n],
-        "truncated": bools[n:], "sent_time_ns": sent, "pose": None, "ranges_m": None}
-    return msg
+    return _batch_from_columns(layout.actor_id, seq, first_step, sent,
+                               *layout.columns(slots), layout.n, layout.obs_dim,
+                               layout.act_dim)
 
 
 def decode_weights(payload: bytes | bytearray | memoryview,

@@ -39,6 +39,7 @@ batching) is off everywhere else: batching is what gives the throughput.
 
 from __future__ import annotations
 
+import _thread
 import ipaddress
 import json
 import logging
@@ -110,21 +111,18 @@ def _is_loopback(endpoint: str) -> bool:
         return False
 
 
-def _ignore_signal(signum: int, frame: Any) -> None:
-    """A Python-level no-op (unlike SIG_IGN, a signal already pending runs it quietly)."""
-
-
 def stop_on_signals(stop: threading.Event, signals: tuple[int, ...]) -> dict[int, Any]:
-    """Set ``stop`` on the first of ``signals``; returns the previous handlers.
+    """Set ``stop`` when one of ``signals`` arrives; returns the previous handlers.
 
-    The handler swaps in a no-op handler for these signals *before* it sets ``stop``: a
-    second signal arriving while ``Event.set`` holds its lock would otherwise run the
-    handler again on the same thread and deadlock on that lock (a double SIGTERM, e.g.
-    systemd's plus a launcher's, hung ``zenav up`` that way)."""
+    Python runs a signal handler on the main thread between two bytecodes, possibly
+    while that thread holds ``stop``'s internal lock (inside ``stop.wait`` or
+    ``stop.set``, which the roles' main loops call all the time). A handler calling
+    ``stop.set()`` there would wait for that lock forever (a double SIGTERM, systemd's
+    plus a launcher's, hung ``zenav up`` that way). So the handler only starts a bare
+    thread (``_thread``: no Python-level lock taken) that sets ``stop`` once the main
+    thread lets go of the lock."""
     def handler(signum: int, frame: Any) -> None:
-        for s in signals:
-            signal.signal(s, _ignore_signal)
-        stop.set()
+        _thread.start_new_thread(stop.set, ())
 
     return {s: signal.signal(s, handler) for s in signals}
 

@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import gc
 import json
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +31,7 @@ from protocol.session import (
 )
 
 KEYS = Keys("test")
+REPO = Path(__file__).resolve().parents[1]
 
 
 def config(endpoint: str, mode: str = "client") -> RunConfig:
@@ -311,3 +316,35 @@ def test_sessions_reconnect_when_the_router_restarts():
         actor.close()
         learner.close()
         router.close()
+
+
+STORM_CHILD = """
+import signal, sys, threading
+from protocol.session import stop_on_signals
+stop = threading.Event()
+stop_on_signals(stop, (signal.SIGTERM,))
+print("ready", flush=True)
+while not stop.wait(0.00001):  # the main thread holds stop's lock as often as it can
+    pass
+signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the storm goes on while this exits
+sys.exit(0)
+"""
+
+
+def test_a_storm_of_sigterms_stops_a_role_without_deadlock():
+    """Signals land while the main thread holds the stop event's lock (it waits on it in
+    a tight loop); a handler setting the event itself would deadlock there."""
+    for _ in range(3):
+        child = subprocess.Popen([sys.executable, "-c", STORM_CHILD], cwd=REPO,
+                                 stdout=subprocess.PIPE, text=True)
+        try:
+            assert child.stdout.readline().strip() == "ready"
+            for _ in range(200):
+                if child.poll() is not None:
+                    break
+                child.send_signal(signal.SIGTERM)
+            assert child.wait(10) == 0
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
