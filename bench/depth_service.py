@@ -21,7 +21,9 @@ not depend on them):
   the bare pass when the thread slept 0.5 ms before it (shorter than any round trip),
   as every pass of a service that waits for its askers starts: on a host whose idle
   cores wake slowly (a shared VM) this alone is slower than the back-to-back figure,
-  which no service can then reach;
+  which no service can then reach: ``<model>_ceiling_service_to_bare_<k>_actors`` =
+  back-to-back / after-idle throughput is the best ratio a service whose model waits
+  even 0.5 ms per batch can show on this host, with a transport that costs nothing;
 - ``<model>_reference_b<k>_frames_per_s``: what the ratio divides by, the model's batched
   throughput: the faster of the bare figure and k / the in-service forward pass. On a
   quiet host they agree; on a busy shared one the scheduler throttles the bare loop (a
@@ -255,6 +257,7 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode
                 record(f"{name}_bare_b{k}_forward_ms", 1000 * k / bare)
                 after_idle = bare_frames_per_s(laser, frames, k, bare_window / 2, IDLE_S)
                 record(f"{name}_bare_b{k}_after_idle_forward_ms", 1000 * k / after_idle)
+                record(f"{name}_ceiling_service_to_bare_{k}_actors", after_idle / bare)
                 fps, forward_s = through_service(k, 8)
                 # the model's speed: the faster of the loop above and the same model's
                 # own k-frame passes inside the service (a reference never slower
