@@ -79,7 +79,7 @@ class ProgressDisplay:
                 f"env steps {f['env_steps']}{total} ({f['env_steps_per_s']:.0f}/s)  "
                 f"updates {f['updates']} ({f['updates_per_s']:.0f}/s)  "
                 f"episodes {f['episodes']}  success {f['success']:.0%}  "
-                f"buffer {f['buffer']}  lost {f['lost']}", highlight=False)
+                f"buffer {f['buffer']}  lost {f['lost']}", highlight=False, soft_wrap=True)
 
     def __enter__(self) -> Self:
         if not self.quiet and self.console.is_terminal:

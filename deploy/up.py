@@ -228,6 +228,10 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
     log.info("run finished: %d env steps, %d updates, %d lost, summary in %s",
              summary["env_steps"], summary["updates"], summary["transitions_lost"],
              run_dir / "summary.json")
+    if not failure:
+        inspect = f"  |  zenav inspect {_mcap_path(cfg)}" if cfg.recorder.enabled else ""
+        log.info("next: zenav eval --policy %s --world eval1 --plot eval1.png  |  "
+                 "zenav plot %s --out curve.png%s", run_dir, run_dir, inspect)
     return 1 if failure else 0
 
 
