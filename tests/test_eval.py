@@ -4,6 +4,7 @@ sane, and the plot is written."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -71,6 +72,13 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     expected.save(tmp_path / "policy.npz")  # a finished run folder: its exported policy
     _, found, obs = _load_policy(str(tmp_path))
     assert found == tmp_path / "policy.npz" and obs is None
+    # a resumed run still training: the policy.npz of its last leg is older than its
+    # newest checkpoint, which is what the run folder evaluates
+    newer = save_checkpoint(checkpoint_path(tmp_path, 100), agent, None, {"env_steps": 0}, cfg)
+    past = (tmp_path / "policy.npz").stat().st_mtime - 60
+    os.utime(tmp_path / "policy.npz", (past, past))
+    _, found, _ = _load_policy(str(tmp_path))
+    assert found == newer
     with pytest.raises(SystemExit, match="no shipped policy"):
         _load_policy(str(tmp_path / "missing.npz"))
     (tmp_path / "torn.pt").write_bytes(b"not a checkpoint")

@@ -63,22 +63,23 @@ def run(args: argparse.Namespace) -> int:
 
 def _load_policy(spec: str):
     """(policy, path, obs mode it was trained with or None) from a policy file, a shipped
-    name, a checkpoint (``.pt``) or a run folder (its ``policy.npz``, else its newest
-    checkpoint)."""
+    name, a checkpoint (``.pt``) or a run folder (the newer of its ``policy.npz`` and
+    its newest checkpoint)."""
     from actors.evaluate import resolve_policy
     from protocol.policy import ExportedPolicy, PolicyError
 
     path = Path(spec)
     if path.is_dir():
-        if (path / "policy.npz").exists():
-            path = path / "policy.npz"
-        else:
-            from learner.checkpoint import latest_checkpoint
-            ckpt = latest_checkpoint(path)
-            if ckpt is None:
-                raise SystemExit(f"zenav eval: {spec}: a folder without policy.npz or "
-                                 "checkpoints/ckpt-*.pt")
-            path = ckpt
+        from learner.checkpoint import latest_checkpoint
+
+        # the newer of the two: a resumed run still training has the policy.npz of its
+        # last leg and newer checkpoints
+        exported, ckpt = path / "policy.npz", latest_checkpoint(path)
+        candidates = [c for c in (exported, ckpt) if c is not None and c.exists()]
+        if not candidates:
+            raise SystemExit(f"zenav eval: {spec}: a folder without policy.npz or "
+                             "checkpoints/ckpt-*.pt")
+        path = max(candidates, key=lambda c: c.stat().st_mtime)
     if path.suffix == ".pt":
         from learner.checkpoint import CheckpointError, policy_from_checkpoint
         try:
