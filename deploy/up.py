@@ -149,6 +149,10 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
 
     run_dir = Path(cfg.run.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    kept = keep_previous_leg(run_dir, _mcap_path(cfg) if cfg.recorder.enabled else None)
+    if kept:
+        log.info("%s holds an earlier run (its learner resumes from the newest checkpoint): "
+                 "kept its files as %s", run_dir, ", ".join(p.name for p in kept))
     (run_dir / "config.toml").write_text(cfg.to_toml())
     endpoint = (cfg.zenoh.listen or [free_tcp_endpoint()])[0]
     child = child_config(cfg, endpoint)
@@ -264,6 +268,29 @@ def _wait_for_roles(session, cfg: RunConfig, sup: Supervisor, roles: list[str],
 
 def _finished(child) -> bool:
     return child.process is None and bool(child.exit_codes) and child.exit_codes[-1] == 0
+
+
+LEG_FILES = ("summary.json", "config.toml", "learner.json")
+"""Files of one ``zenav up`` in its run folder (plus the recording)."""
+
+
+def keep_previous_leg(run_dir: Path, mcap: Path | None) -> list[Path]:
+    """Rename the files an earlier ``zenav up`` left in ``run_dir`` (a resumed
+    training) with that leg's number, ``summary-1.json``, ``run-1.mcap``, ... (the
+    first number free for all of them), so that this run does not overwrite them;
+    returns the new paths (empty for a fresh folder). The checkpoints stay: the learner
+    resumes from them."""
+    old = [run_dir / name for name in LEG_FILES] + ([mcap] if mcap is not None else [])
+    old = [p for p in old if p.exists()]
+    if not old:
+        return []
+    leg = 1
+    while any(p.with_name(f"{p.stem}-{leg}{p.suffix}").exists() for p in old):
+        leg += 1
+    kept = [p.with_name(f"{p.stem}-{leg}{p.suffix}") for p in old]
+    for src, dst in zip(old, kept):
+        src.rename(dst)
+    return kept
 
 
 def _mcap_path(cfg: RunConfig) -> Path:

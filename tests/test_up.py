@@ -112,3 +112,21 @@ def test_actor_sigkill_mid_run_the_rest_goes_on(tmp_path):
     assert summary["per_actor"]["1"]["env_steps"] >= 1500
     assert summary["env_steps"] >= 3000 and summary["updates"] > 0
     assert summary["transitions_rejected"] == 0
+
+
+def test_a_resumed_run_keeps_the_earlier_legs_files(tmp_path):
+    """``zenav up`` twice in one run folder: the second leg's summary, config, learner
+    report and recording do not overwrite the first's (renamed summary-1.json, ...)."""
+    from deploy.up import keep_previous_leg
+
+    mcap = tmp_path / "run.mcap"
+    assert keep_previous_leg(tmp_path, mcap) == []  # a fresh folder
+    for leg in (1, 2):
+        for name in ("summary.json", "config.toml", "learner.json", "run.mcap"):
+            (tmp_path / name).write_text(f"leg {leg}")
+        kept = keep_previous_leg(tmp_path, mcap)
+        assert sorted(p.name for p in kept) == sorted(
+            f"{stem}-{leg}{suffix}" for stem, suffix in (("summary", ".json"),
+            ("config", ".toml"), ("learner", ".json"), ("run", ".mcap")))
+        assert all(p.read_text() == f"leg {leg}" for p in kept)
+        assert not (tmp_path / "summary.json").exists() and not mcap.exists()
