@@ -154,6 +154,7 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
         log.info("%s holds an earlier run (its learner resumes from the newest checkpoint): "
                  "kept its files as %s", run_dir, ", ".join(p.name for p in kept))
     (run_dir / "config.toml").write_text(cfg.to_toml())
+    resumed = resumed_accounting(run_dir)
     endpoint = (cfg.zenoh.listen or [free_tcp_endpoint()])[0]
     child = child_config(cfg, endpoint)
     toml = child.to_toml()
@@ -223,7 +224,7 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
         router.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
-    summary = make_summary(cfg, totals, run_dir, time.monotonic() - started, sup)
+    summary = make_summary(cfg, totals, run_dir, time.monotonic() - started, sup, resumed)
     summary["failure"] = failure
     text = json.dumps(summary, indent=2)
     (run_dir / "summary.json").write_text(text)
@@ -293,19 +294,47 @@ def keep_previous_leg(run_dir: Path, mcap: Path | None) -> list[Path]:
     return kept
 
 
+def resumed_accounting(run_dir: Path) -> dict[str, int]:
+    """The learner's accounting in the checkpoint this run resumes from (its counters
+    go on from there), so that the summary counts this run alone; empty for a fresh run
+    or a checkpoint the learner will not load either (it then starts fresh and says so)."""
+    from learner.checkpoint import CheckpointError, checkpoint_counters, latest_checkpoint
+    from learner.ingest import Ingest
+
+    path = latest_checkpoint(run_dir)
+    if path is None:
+        return {}
+    try:
+        counters = checkpoint_counters(path)
+    except CheckpointError:
+        return {}
+    return {**Ingest.totals_of(counters), "updates": counters["updates"],
+            "weight_versions": int(counters.get("broadcasts", 0))}
+
+
 def _mcap_path(cfg: RunConfig) -> Path:
     return Path(cfg.recorder.path) if cfg.recorder.path else Path(cfg.run.run_dir) / "run.mcap"
 
 
 def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float,
-                 sup: Supervisor) -> dict[str, Any]:
-    """``summary.json``: counts from the actors' final metrics and the learner's report."""
+                 sup: Supervisor, resumed: dict[str, int] | None = None) -> dict[str, Any]:
+    """``summary.json``: counts from the actors' final metrics and the learner's report.
+
+    Counts are this run's: a resumed learner's counters go on from its checkpoint
+    (``resumed``, :func:`resumed_accounting`), which is taken off; ``updates`` stays the
+    policy's total (``resumed_updates`` of them before this run)."""
     learner_file = run_dir / "learner.json"
     learner = json.loads(learner_file.read_text()) if learner_file.exists() else totals.learner
+    resumed = resumed or {}
+
+    def learner_count(key: str) -> int:
+        return int(learner.get(key, 0)) - int(resumed.get(key, 0))
+
     sent = totals.total("transitions_sent")
-    received = int(learner.get("transitions_received", 0))
+    received = learner_count("transitions_received")
     env_steps = totals.total("env_steps")
     updates = int(learner.get("updates", 0))
+    run_updates = learner_count("updates")
     with totals.lock:
         per_actor = {str(i): {k: v.get(k, 0) for k in (
             "env_steps", "transitions_sent", "weights_received", "policy_version",
@@ -314,15 +343,16 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
         "run": cfg.run.name, "run_dir": str(run_dir), "obs": cfg.env.obs,
         "algo": cfg.learner.algo, "world": cfg.env.world, "actors": cfg.actors.count,
         "env_steps": env_steps, "updates": updates,
+        "resumed_updates": int(resumed.get("updates", 0)),
         "transitions_sent": sent, "transitions_received": received,
         "transitions_lost": max(0, sent - received),
-        "transitions_rejected": int(learner.get("transitions_rejected", 0)),
-        "sequence_gaps": int(learner.get("sequence_gaps", 0)),
-        "weight_versions": int(learner.get("weight_versions", 0)),
+        "transitions_rejected": learner_count("transitions_rejected"),
+        "sequence_gaps": learner_count("sequence_gaps"),
+        "weight_versions": learner_count("weight_versions"),
         "episodes": totals.total("episodes"), "goals_reached": totals.total("goals_reached"),
         "collisions": totals.total("collisions"),
         "wall_s": wall_s, "env_steps_per_s": env_steps / wall_s if wall_s else 0.0,
-        "updates_per_s": updates / wall_s if wall_s else 0.0,
+        "updates_per_s": run_updates / wall_s if wall_s else 0.0,
         # Sum of the actors' own rates (acting time only, no start-up): the throughput
         # of the running system, comparable across actor counts.
         "acting_env_steps_per_s": sum(a["env_steps_per_s"] for a in per_actor.values()),

@@ -162,6 +162,14 @@ def _read(path: Path, device: str) -> dict[str, Any]:
     return state
 
 
+def checkpoint_counters(path: str | Path) -> dict[str, int]:
+    """The learner counters saved in a checkpoint (``updates`` among them), e.g. the
+    accounting a resumed run starts from; raises :class:`CheckpointError` as
+    :func:`load_checkpoint`."""
+    state = _read(Path(path), "cpu")
+    return {**state["counters"], "updates": int(state["agent"]["updates"])}
+
+
 def load_checkpoint(path: str | Path, agent: Agent, buffer: ReplayBuffer | None = None,
                     restore_rng: bool = True) -> dict[str, Any]:
     """Restore ``agent`` (and ``buffer``, if given and the file has one) from ``path``.

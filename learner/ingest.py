@@ -173,6 +173,14 @@ class Ingest:
             flat.update({f"actor.{i}.{k}": v for k, v in asdict(acct).items()})
         return flat
 
+    @classmethod
+    def totals_of(cls, flat: dict[str, int]) -> dict[str, int]:
+        """:meth:`totals` of saved :meth:`counters` (a checkpoint's), without a buffer."""
+        ingest = cls.__new__(cls)
+        ingest.rejected, ingest.reject_reasons, ingest.accounts = 0, Counter(), {}
+        ingest.restore(flat)
+        return ingest.totals()
+
     def restore(self, flat: dict[str, int]) -> None:
         """Inverse of :meth:`counters`."""
         self.rejected = int(flat.get("rejected", 0))
@@ -184,14 +192,18 @@ class Ingest:
                 acct = self.accounts.setdefault(int(parts[1]), ActorAccount())
                 setattr(acct, parts[2], int(value))
 
+    def totals(self) -> dict[str, int]:
+        """The accounting summed over actors: received, sent seen, lost, gaps, rejected."""
+        acc = self.accounts.values()
+        return {"transitions_received": sum(a.received for a in acc),
+                "transitions_sent_seen": sum(a.sent_seen for a in acc),
+                "transitions_lost": sum(a.lost for a in acc),
+                "sequence_gaps": sum(a.gaps for a in acc),
+                "transitions_rejected": self.rejected}
+
     def metrics(self) -> dict[str, int]:
         """Totals and per-actor figures for ``metrics/learner``."""
-        acc = self.accounts.values()
-        values = {"transitions_received": sum(a.received for a in acc),
-                  "transitions_sent_seen": sum(a.sent_seen for a in acc),
-                  "transitions_lost": sum(a.lost for a in acc),
-                  "sequence_gaps": sum(a.gaps for a in acc),
-                  "transitions_rejected": self.rejected}
+        values = self.totals()
         values.update({f"rejected_{r}": n for r, n in self.reject_reasons.items()})
         for i, a in self.accounts.items():
             values.update({f"actor{i}_received": a.received, f"actor{i}_next_step": a.next_step,

@@ -130,3 +130,19 @@ def test_a_resumed_run_keeps_the_earlier_legs_files(tmp_path):
             ("config", ".toml"), ("learner", ".json"), ("run", ".mcap")))
         assert all(p.read_text() == f"leg {leg}" for p in kept)
         assert not (tmp_path / "summary.json").exists() and not mcap.exists()
+
+
+def test_a_resumed_run_counts_its_own_transitions(tmp_path):
+    """A second ``zenav up`` in the same run folder resumes the learner from its
+    checkpoint; its summary counts that run's transitions (not the learner's totals
+    since the first run), and the first run's summary is kept."""
+    for _ in range(2):
+        proc, run_dir = zenav_up(tmp_path, steps=600)
+        finish(proc)
+    first = json.loads((run_dir / "summary-1.json").read_text())
+    second = json.loads((run_dir / "summary.json").read_text())
+    assert second["resumed_updates"] == first["updates"] > 0
+    assert second["updates"] > first["updates"]
+    for s in (first, second):
+        assert s["transitions_received"] == s["transitions_sent"] == s["env_steps"] >= 600
+        assert s["transitions_lost"] == 0
