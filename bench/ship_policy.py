@@ -36,6 +36,12 @@ def record(run: Path, name: str, note: str) -> dict:
            "transitions_lost": summary["transitions_lost"],
            "machine": f"{os.cpu_count()}-core {platform.machine()} CPU, no GPU",
            "eval": {}}
+    if (run / "config.toml").exists():  # what the policy sees: zenav eval uses the same
+        from actors.evaluate import SENSOR_KEYS
+        from protocol.config import load_config
+
+        env = load_config(run / "config.toml").env
+        rec["sensor"] = {k: getattr(env, k) for k in SENSOR_KEYS if k != "obs"}
     for ev in sorted(run.glob("eval-*.json")):
         data = json.loads(ev.read_text())
         rec["eval"][ev.stem.removeprefix("eval-")] = {k: data[k] for k in EVAL_KEYS}

@@ -62,16 +62,16 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     cfg.env.obs = "camera"
     agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
     path = save_checkpoint(checkpoint_path(tmp_path, 0), agent, None, {"env_steps": 0}, cfg)
-    policy, found, obs = _load_policy(str(tmp_path))  # the run folder: newest checkpoint
-    assert found == path and obs == "camera"
+    policy, found, env = _load_policy(str(tmp_path))  # the run folder: newest checkpoint
+    assert found == path and env["obs"] == "camera"
     x = np.random.default_rng(0).uniform(-1, 1, (5, obs_dim(cfg.env))).astype(np.float32)
     expected = agent.export_policy(cfg.hash(), version=0)
     for row in x:
         np.testing.assert_allclose(policy.act(row, deterministic=True),
                                    expected.act(row, deterministic=True), atol=1e-6)
     expected.save(tmp_path / "policy.npz")  # a finished run folder: its exported policy
-    _, found, obs = _load_policy(str(tmp_path))
-    assert found == tmp_path / "policy.npz" and obs is None
+    _, found, env = _load_policy(str(tmp_path))
+    assert found == tmp_path / "policy.npz" and env is None  # no config.toml beside it
     # a resumed run still training: the policy.npz of its last leg is older than its
     # newest checkpoint, which is what the run folder evaluates
     newer = save_checkpoint(checkpoint_path(tmp_path, 100), agent, None, {"env_steps": 0}, cfg)
@@ -94,3 +94,27 @@ def test_eval_on_validation_routes(tmp_path):
     assert [r["seed"] for r in report["runs"]] == [0, 1]
     assert all(0.0 < r["travel_time_s"] <= 360.0 for r in report["runs"])
     assert png[:4] == b"\x89PNG"
+
+
+def test_evaluation_uses_the_training_runs_sensor(tmp_path):
+    """A policy trained with other sensor settings (here 5 rays per laser beam) is
+    evaluated with them: from its run folder's config.toml, or a shipped record's
+    ``sensor``; a key the user sets wins."""
+    from actors.evaluate import apply_sensor, resolve_policy
+    from deploy.commands.eval import _load_policy
+    from protocol.config import RunConfig
+
+    trained = RunConfig()
+    trained.env.laser_rays_per_beam = 5
+    (tmp_path / "config.toml").write_text(trained.to_toml())
+    (tmp_path / "policy.npz").write_bytes(resolve_policy("laser-env2").read_bytes())
+    _, _, env = _load_policy(str(tmp_path))
+    cfg = RunConfig()
+    assert apply_sensor(cfg, env) == {"laser_rays_per_beam": 5}
+    assert cfg.env.laser_rays_per_beam == 5 and cfg.env.obs == "laser"
+    mine = RunConfig()
+    mine.env.laser_rays_per_beam = 3
+    assert apply_sensor(mine, env, keep={"laser_rays_per_beam"}) == {}
+    assert mine.env.laser_rays_per_beam == 3
+    _, _, shipped = _load_policy("laser-env2-sector")
+    assert shipped["laser_rays_per_beam"] == 5 and shipped["obs"] == "laser"

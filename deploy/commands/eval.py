@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 from protocol.cli_args import add_config_arguments
@@ -25,7 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=int, default=5, help="runs (seeds seed..seed+runs-1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first run")
     parser.add_argument("--obs", choices=("laser", "camera"),
-                        help="observation source (default: the policy's training run's)")
+                        help="observation source (default: the policy's training run's; "
+                        "its other sensor settings, actors.evaluate.SENSOR_KEYS, are used "
+                        "too unless --set)")
     parser.add_argument("--depth", choices=("service", "oracle"), default="service",
                         help="camera mode: the depth network service, or ground-truth depth")
     parser.add_argument("--json", metavar="FILE", help="write the report here")
@@ -34,11 +37,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from actors.evaluate import eval_config, evaluate, plot_runs
+    from actors.evaluate import apply_sensor, eval_config, evaluate, plot_runs
 
-    policy, path, trained_obs = _load_policy(args.policy)
+    policy, path, trained_env = _load_policy(args.policy)
     cfg = eval_config(load_config(args.config, args.overrides))
-    cfg.env.obs = args.obs or trained_obs or cfg.env.obs
+    mine = {o.split("=", 1)[0].strip().removeprefix("env.") for o in args.overrides or ()}
+    changed = apply_sensor(cfg, trained_env or {}, mine | ({"obs"} if args.obs else set()))
+    if args.obs:
+        cfg.env.obs = args.obs
+    shown = {k: v for k, v in changed.items() if k != "obs"}
+    if shown:
+        print("the policy's training sensor: " + ", ".join(f"env.{k} = {v}"
+                                                         for k, v in shown.items()))
     cfg.env.depth_backend = args.depth
     print(f"evaluating {path.name} ({policy.algo}, version {policy.version}) on "
           f"{args.world}, {cfg.env.obs} observations, {args.runs} runs", flush=True)
@@ -62,9 +72,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _load_policy(spec: str):
-    """(policy, path, obs mode it was trained with or None) from a policy file, a shipped
-    name, a checkpoint (``.pt``) or a run folder (the newer of its ``policy.npz`` and
-    its newest checkpoint)."""
+    """(policy, path, the ``[env]`` settings it was trained with or None) from a policy
+    file, a shipped name, a checkpoint (``.pt``) or a run folder (the newer of its
+    ``policy.npz`` and its newest checkpoint)."""
     from actors.evaluate import resolve_policy
     from protocol.policy import ExportedPolicy, PolicyError
 
@@ -86,19 +96,26 @@ def _load_policy(spec: str):
             policy, trained = policy_from_checkpoint(path)
         except CheckpointError as exc:
             raise SystemExit(f"zenav eval: {exc}") from None
-        return policy, path, trained.env.obs
+        return policy, path, asdict(trained.env)
     try:
         path = resolve_policy(path)
-        return ExportedPolicy.load(path), path, _trained_obs(path)
+        return ExportedPolicy.load(path), path, _trained_env(path)
     except PolicyError as exc:
         raise SystemExit(f"zenav eval: {exc}") from None
 
 
-def _trained_obs(policy_path: Path) -> str | None:
-    """The obs mode recorded next to a shipped policy (``<name>.json``), if any."""
+def _trained_env(policy_path: Path) -> dict | None:
+    """The ``[env]`` settings a policy file was trained with: its run folder's
+    ``config.toml`` (``policy.npz`` of a ``zenav up`` run), else the ``sensor`` (and
+    ``obs``) of the record beside a shipped policy (``<name>.json``); None if neither."""
+    run_config = policy_path.parent / "config.toml"
+    if run_config.exists():
+        return asdict(load_config(run_config).env)
     meta = policy_path.with_suffix(".json")
     if meta.exists():
-        return json.loads(meta.read_text()).get("obs")
+        record = json.loads(meta.read_text())
+        trained = {**record.get("sensor", {}), "obs": record.get("obs")}
+        return {k: v for k, v in trained.items() if v is not None}
     return None
 
 

@@ -188,6 +188,7 @@ def plot(path: str | Path, out: str | Path, window: int = 20) -> list[str]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     c = load_curves(path)
     ps = panels(c, window)
@@ -206,6 +207,7 @@ def plot(path: str | Path, out: str | Path, window: int = 20) -> list[str]:
                 ax.plot(x, y, label=label, **kw)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel(c.x_label, fontsize=8)
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 150k, not 150000 (they collide)
         ax.grid(alpha=0.3)
         if len(series) > 1:
             ax.legend(fontsize=7)
