@@ -194,9 +194,9 @@ def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str 
                     label=f"run {r.seed}: {r.finished_destinations}/{r.destinations}, {r.outcome}")
             if r.outcome.startswith("collision"):
                 ax.plot(*xy[-1], marker="X", color="red", ms=12, mec="black")
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), fontsize=8, ncol=1)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=8, ncol=1)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=110, bbox_inches="tight")  # the legend below the map
     plt.close(fig)
 
 
