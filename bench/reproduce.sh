@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Regenerates every number in RESULTS.md: trains the five shipped policies with the
+# Regenerates every number in RESULTS.md: trains the shipped policies with the
 # distributed system (zenav up), evaluates each on both office scenarios (5 runs), draws
 # the learning curves, measures depth accuracy and runs the speed benchmarks; then
 # prints RESULTS.md's tables (bench/results_table.py).
 #
-#   bash bench/reproduce.sh            # full: about 2-3 hours on a 2-core CPU machine
+#   bash bench/reproduce.sh            # full: about 3-4 hours on a 2-core CPU machine
 #   bash bench/reproduce.sh --quick    # smoke run of every step (2 policies): ~10 minutes
 #   OUT=somewhere bash bench/reproduce.sh [--quick]   # results folder (default results/)
 #   SHIP=1 bash bench/reproduce.sh     # also copy the trained policies to actors/policies/
@@ -36,6 +36,7 @@ RANDOM_LAYOUTS="--set env.random_layouts=0.75"
 # the shipped policies (camera-env2 was stopped at 113,850 steps by the time budget).
 POLICIES=(
   "laser-env2|env2|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS"
+  "laser-env2-sector|env2|laser|sac|$(steps 400000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
   "camera-env2|env2|camera|sac|$(steps 113850)|$RANDOM_LAYOUTS"
   "laser-env2-ddpg|env2|laser|ddpg|$(steps 100000)|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
   "laser-env1|env1|laser|sac|$(steps 60000)|$RANDOM_LAYOUTS"

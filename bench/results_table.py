@@ -32,8 +32,8 @@ PAPER = {
 }
 PAPER_MIN_PER_10K = 45.0
 # Shipped policies first, in the paper's order; other run folders follow by name.
-ORDER = ["laser-env1", "laser-env1-paper", "camera-env1", "laser-env2", "camera-env2",
-         "laser-env2-ddpg"]
+ORDER = ["laser-env1", "laser-env1-paper", "camera-env1", "laser-env2", "laser-env2-sector",
+         "camera-env2", "laser-env2-ddpg"]
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -59,12 +59,19 @@ def _label(run: Path, summary: dict[str, Any] | None) -> str:
     if not summary:
         return run.name
     import tomllib
-    share = 0.0
-    if (run / "config.toml").exists():
-        share = tomllib.loads((run / "config.toml").read_text()).get("env", {}).get(
-            "random_layouts", 0.0)
+    conf = (tomllib.loads((run / "config.toml").read_text())
+            if (run / "config.toml").exists() else {})
+    env, algo = conf.get("env", {}), conf.get(summary["algo"], {})
+    extra = ""
+    if env.get("random_layouts", 0.0):
+        extra += f" + random layouts {env['random_layouts']:g}"
+    if env.get("laser_rays_per_beam", 1) > 1:  # what differs from the paper's recipe
+        extra += f" + {env['laser_rays_per_beam']} rays per beam"
+    if env.get("c_r", 500.0) != 500.0:
+        extra += f" + c_r {env['c_r']:g}"
+    if algo.get("gamma", 0.99) != 0.99:
+        extra += f" + discount {algo['gamma']:g}"
     world = summary["world"].replace("env", "Env-")
-    extra = f" + random layouts {share:g}" if share else ""
     return f"{summary['obs']} {summary['algo'].upper()} + {world}{extra}"
 
 
