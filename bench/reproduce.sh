@@ -36,8 +36,8 @@ RANDOM_LAYOUTS="--set env.random_layouts=0.75"
 # the shipped policies (camera-env2 was stopped at 113,850 steps by the time budget).
 POLICIES=(
   "laser-env2|env2|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS"
-  "laser-env2-sector|env2|laser|sac|$(steps 400000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
   "camera-env2|env2|camera|sac|$(steps 113850)|$RANDOM_LAYOUTS"
+  "laser-env2-sector|env2|laser|sac|$(steps 400000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
   "laser-env2-ddpg|env2|laser|ddpg|$(steps 100000)|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
   "laser-env1|env1|laser|sac|$(steps 60000)|$RANDOM_LAYOUTS"
   "laser-env1-paper|env1|laser|sac|$(steps 60000)|"
