@@ -238,6 +238,9 @@ def test_actors_in_step_share_batches(router, sessions, spin_s):
 
     def actor(i: int) -> None:
         client = DepthServiceClient(sessions[1], cfg, actor_id=i)
+        # both start in step only once each sees the service (a querier declared before
+        # discovery finds no queryable and its client waits a retry interval)
+        wait_for(lambda: client._querier.matching_status.matching, 5.0)
         start.wait()
         try:
             for v in range(30):
