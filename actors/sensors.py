@@ -96,12 +96,18 @@ class Laser:
                                       physicsClientId=client._client)
         self._lo, self._hi = np.float32(range_min), np.float32(range_max)
 
+    def beams(self, rays: np.ndarray) -> np.ndarray:
+        """Per-beam values (n,) of per-ray values (n * k,): each beam's minimum (the
+        nearest hit of its sector's rays); the rays themselves when k = 1."""
+        if self.rays_per_beam == 1:
+            return rays
+        return rays.reshape(self._n, self.rays_per_beam).min(axis=1)
+
     def scan(self, rng: np.random.Generator | None = None) -> np.ndarray:
         """One scan: float32 ranges (n,), metres, right to left, clipped to
         [range_min, range_max]; Gaussian noise of ``noise_std`` added when rng is given."""
-        r = np.fromiter((h[2] for h in self._ray()), dtype=np.float32, count=self._m)
-        if self.rays_per_beam > 1:  # each beam: the nearest hit of its sector's rays
-            r = r.reshape(self._n, self.rays_per_beam).min(axis=1)
+        r = self.beams(np.fromiter((h[2] for h in self._ray()), dtype=np.float32,
+                                   count=self._m))
         r *= self._hi  # hit fraction of a ray range_max long: already <= range_max
         if self.noise_std > 0.0 and rng is not None:
             r += rng.normal(0.0, self.noise_std, self._n).astype(np.float32)

@@ -240,9 +240,8 @@ class NavWorld:
         """Noise-free laser scan of a robot standing at (x, y, yaw)."""
         mx, my, mz = LASER_MOUNT_M
         c, s = math.cos(yaw), math.sin(yaw)
-        rays = self.ranges_at(x + c * mx - s * my, y + s * mx + c * my, mz, yaw,
-                              self.laser.ray_angles)
-        return rays.reshape(len(self.laser.angles), -1).min(axis=1)
+        return self.laser.beams(self.ranges_at(x + c * mx - s * my, y + s * mx + c * my,
+                                               mz, yaw, self.laser.ray_angles))
 
     def camera_beam_ranges(self, x: float, y: float, yaw: float) -> np.ndarray:
         """True ranges along the camera's pseudo-laser beams (``protocol.camera``), cast

@@ -1,6 +1,6 @@
 """Pick a run's best checkpoint on validation routes, never on the evaluation offices.
 
-    python bench/select_checkpoint.py CKPT_OR_DIR... [--runs 6] [--json FILE] [--export FILE.npz]
+    python bench/select_checkpoint.py CKPT_OR_DIR_OR_RUN_DIR... [--runs 6] [--json FILE] [--export FILE.npz]
 
 Every checkpoint (``.pt`` files, or every ``ckpt-*.pt`` in the folders given) is driven
 with ``zenav eval --world rooms --runs N``: N routes of 6 destinations in new random
@@ -23,7 +23,11 @@ from pathlib import Path
 
 def checkpoints(paths: list[Path]) -> list[Path]:
     found: list[Path] = []
+    from learner.checkpoint import checkpoint_dir
+
     for p in paths:
+        if p.is_dir() and checkpoint_dir(p).is_dir():  # a run folder
+            p = checkpoint_dir(p)
         found += sorted(p.glob("ckpt-*.pt")) if p.is_dir() else [p]
     if not found:
         raise SystemExit(f"select_checkpoint: no checkpoints in {', '.join(map(str, paths))}")

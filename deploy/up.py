@@ -297,7 +297,7 @@ def keep_previous_leg(run_dir: Path, mcap: Path | None) -> list[Path]:
 def resumed_accounting(run_dir: Path) -> dict[str, int]:
     """The learner's accounting in the checkpoint this run resumes from (its counters
     go on from there), so that the summary counts this run alone; empty for a fresh run
-    or a checkpoint the learner will not load either (it then starts fresh and says so)."""
+    or an unreadable checkpoint (which the learner then reports when it fails on it)."""
     from learner.checkpoint import CheckpointError, checkpoint_counters, latest_checkpoint
     from learner.ingest import Ingest
 
@@ -328,7 +328,8 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
     resumed = resumed or {}
 
     def learner_count(key: str) -> int:
-        return int(learner.get(key, 0)) - int(resumed.get(key, 0))
+        """This run's part of a learner counter (0 when the learner never reported it)."""
+        return int(learner[key]) - int(resumed.get(key, 0)) if key in learner else 0
 
     sent = totals.total("transitions_sent")
     received = learner_count("transitions_received")

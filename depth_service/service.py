@@ -228,9 +228,9 @@ class DepthService:
             if len(self._pending) >= self._wake_at:
                 self._ready.notify()
 
-    def _finish(self, query: zenoh.Query, reply: DepthReply | None = None,
+    def _answer(self, query: zenoh.Query, reply: DepthReply | None = None,
                 error: str | None = None) -> None:
-        """Answer (a reply, or a Zenoh error reply) and finalise one query."""
+        """Answer one query (a reply, or a Zenoh error reply), not finalising it."""
         try:
             if reply is not None:
                 query.reply(self.keys.depth_infer, reply.encode())
@@ -238,6 +238,12 @@ class DepthService:
                 query.reply_err(error or "depth service error")
         except zenoh.ZError as exc:  # the asker gave up or the session is closing
             log.debug("could not answer a depth query: %s", exc)
+
+    def _finish(self, query: zenoh.Query, reply: DepthReply | None = None,
+                error: str | None = None) -> None:
+        """Answer and finalise one query."""
+        try:
+            self._answer(query, reply, error)
         finally:
             query.drop()
 
@@ -344,13 +350,12 @@ class DepthService:
             self._answered(batch, time.monotonic())
         # every answer first, then the finals: an actor needs only its answer (its
         # client takes it as it arrives), so none waits for the others' finals
-        for p, reply in zip(batch, replies):
-            try:
-                p.query.reply(self.keys.depth_infer, reply.encode())
-            except zenoh.ZError as exc:  # the asker gave up or the session is closing
-                log.debug("could not answer a depth query: %s", exc)
-        for p in batch:
-            p.query.drop()
+        try:
+            for p, reply in zip(batch, replies):
+                self._answer(p.query, reply)
+        finally:
+            for p in batch:
+                p.query.drop()
 
     def _answered(self, batch: list[_Pending], now: float) -> None:
         """Note that these actors' answers go out now (before they do: an actor's next

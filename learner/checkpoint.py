@@ -149,9 +149,10 @@ def save_checkpoint(path: str | Path, agent: Agent, buffer: ReplayBuffer | None,
     return path
 
 
-def _read(path: Path, device: str) -> dict[str, Any]:
+def _read(path: Path, device: str, mmap: bool = False) -> dict[str, Any]:
+    """The checkpoint's contents; ``mmap``: tensors mapped, read only when used."""
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        state = torch.load(path, map_location=device, weights_only=True, mmap=mmap)
     except FileNotFoundError:
         raise CheckpointError(f"{path}: checkpoint not found") from None
     except Exception as exc:  # torch raises several types for a torn / foreign file
@@ -166,7 +167,7 @@ def checkpoint_counters(path: str | Path) -> dict[str, int]:
     """The learner counters saved in a checkpoint (``updates`` among them), e.g. the
     accounting a resumed run starts from; raises :class:`CheckpointError` as
     :func:`load_checkpoint`."""
-    state = _read(Path(path), "cpu")
+    state = _read(Path(path), "cpu", mmap=True)  # the networks and the replay stay unread
     return {**state["counters"], "updates": int(state["agent"]["updates"])}
 
 

@@ -62,6 +62,28 @@ class ActorAccount:
         return self.sent_before + self.next_step
 
 
+def _parse_counters(flat: dict[str, int]) -> tuple[int, Counter, dict[int, ActorAccount]]:
+    """(rejected, reasons, accounts) of flat :meth:`Ingest.counters`."""
+    reasons: Counter = Counter()
+    accounts: dict[int, ActorAccount] = {}
+    for name, value in flat.items():
+        parts = name.split(".")
+        if parts[0] == "rejected" and len(parts) == 2:
+            reasons[parts[1]] = int(value)
+        elif parts[0] == "actor" and len(parts) == 3:
+            setattr(accounts.setdefault(int(parts[1]), ActorAccount()), parts[2], int(value))
+    return int(flat.get("rejected", 0)), reasons, accounts
+
+
+def _totals(accounts: dict[int, ActorAccount], rejected: int) -> dict[str, int]:
+    acc = accounts.values()
+    return {"transitions_received": sum(a.received for a in acc),
+            "transitions_sent_seen": sum(a.sent_seen for a in acc),
+            "transitions_lost": sum(a.lost for a in acc),
+            "sequence_gaps": sum(a.gaps for a in acc),
+            "transitions_rejected": rejected}
+
+
 class Ingest:
     """Validated, accounted insertion of transition batches into ``buffer``."""
 
@@ -173,33 +195,18 @@ class Ingest:
             flat.update({f"actor.{i}.{k}": v for k, v in asdict(acct).items()})
         return flat
 
-    @classmethod
-    def totals_of(cls, flat: dict[str, int]) -> dict[str, int]:
+    @staticmethod
+    def totals_of(flat: dict[str, int]) -> dict[str, int]:
         """:meth:`totals` of saved :meth:`counters` (a checkpoint's), without a buffer."""
-        ingest = cls.__new__(cls)
-        ingest.rejected, ingest.reject_reasons, ingest.accounts = 0, Counter(), {}
-        ingest.restore(flat)
-        return ingest.totals()
+        return _totals(_parse_counters(flat)[2], int(flat.get("rejected", 0)))
 
     def restore(self, flat: dict[str, int]) -> None:
         """Inverse of :meth:`counters`."""
-        self.rejected = int(flat.get("rejected", 0))
-        for name, value in flat.items():
-            parts = name.split(".")
-            if parts[0] == "rejected" and len(parts) == 2:
-                self.reject_reasons[parts[1]] = int(value)
-            elif parts[0] == "actor" and len(parts) == 3:
-                acct = self.accounts.setdefault(int(parts[1]), ActorAccount())
-                setattr(acct, parts[2], int(value))
+        self.rejected, self.reject_reasons, self.accounts = _parse_counters(flat)
 
     def totals(self) -> dict[str, int]:
         """The accounting summed over actors: received, sent seen, lost, gaps, rejected."""
-        acc = self.accounts.values()
-        return {"transitions_received": sum(a.received for a in acc),
-                "transitions_sent_seen": sum(a.sent_seen for a in acc),
-                "transitions_lost": sum(a.lost for a in acc),
-                "sequence_gaps": sum(a.gaps for a in acc),
-                "transitions_rejected": self.rejected}
+        return _totals(self.accounts, self.rejected)
 
     def metrics(self) -> dict[str, int]:
         """Totals and per-actor figures for ``metrics/learner``."""

@@ -15,7 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from protocol.cli_args import add_config_arguments
-from protocol.config import load_config
+from protocol.config import load_config, parse_override
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
 
     policy, path, trained_env = _load_policy(args.policy)
     cfg = eval_config(load_config(args.config, args.overrides))
-    mine = {o.split("=", 1)[0].strip().removeprefix("env.") for o in args.overrides or ()}
+    mine = {key for section, key, _ in map(parse_override, args.overrides or ())
+            if section == "env"}
     changed = apply_sensor(cfg, trained_env or {}, mine | ({"obs"} if args.obs else set()))
     if args.obs:
         cfg.env.obs = args.obs
