@@ -148,6 +148,8 @@ class NavEnv(gym.Env):
             if not isinstance(backend, DepthBackend):
                 raise TypeError(f"depth_backend {backend!r} has no ranges(rgb, depth_gt) method")
             return backend
+        if cfg.depth_backend == "raycast":
+            return None  # _ranges casts the camera's beams itself
         if cfg.depth_backend == "service":
             raise ConfigError("env.depth_backend='service': the depth service client is "
                               "provided by the actor process; pass it as NavEnv(depth_backend=...) "
@@ -234,6 +236,11 @@ class NavEnv(gym.Env):
     def _ranges(self) -> np.ndarray:
         if not self._camera:
             return self.world.scan(self.np_random)
+        if self.depth_backend is None:  # raycast: the oracle's ranges without an image
+            r = self.world.camera_beam_ranges(*self.world.pose())
+            if self.cfg.laser_noise_std_m > 0.0:
+                r = r + self.np_random.normal(0.0, self.cfg.laser_noise_std_m, len(r))
+            return np.clip(r, self.cfg.range_min_m, self.cfg.range_max_m).astype(np.float32)
         rgb, depth = self.world.camera_frame()
         self._last_rgb = rgb
         r = np.asarray(self.depth_backend.ranges(rgb, depth), dtype=np.float32)

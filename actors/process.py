@@ -183,7 +183,8 @@ class Actor:
         self._episodes = episodes_publisher(session, self.keys, actor_id)
         self._metrics = metrics_publisher(session, self.keys, f"actor-{actor_id}")
         self._camera = None  # sampled camera frames for the recorder (camera mode)
-        if cfg.env.obs == "camera" and cfg.recorder.enabled:
+        if (cfg.env.obs == "camera" and cfg.recorder.enabled
+                and cfg.env.depth_backend != "raycast"):  # raycast renders no frames
             from protocol.mcap_log.recorder import camera_publisher
 
             self._camera = camera_publisher(session, self.keys, actor_id)

@@ -84,8 +84,11 @@ class EnvSection:
     camera_hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",
                                 min=10.0, max=170.0)
     depth_backend: str = _f("oracle", "camera-mode range source: the depth service over "
-                            "Zenoh, or the ground-truth 'oracle' depth row",
-                            choices=("service", "oracle"))
+                            "Zenoh, the ground-truth 'oracle' depth row, or 'raycast': the "
+                            "oracle's ranges cast as rays along the camera beams, no image "
+                            "rendered (about 4x faster training; no camera frames recorded; "
+                            "laser_noise_std_m applies)",
+                            choices=("service", "oracle", "raycast"))
     start_jitter_m: float = _f(0.0, "uniform jitter of the start position", min=0.0)
     random_layouts: float = _f(0.0, "share of training episodes played in a fresh random "
                                "office-like layout (rooms, doors, furniture; "

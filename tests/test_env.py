@@ -415,3 +415,30 @@ def test_observations_stay_in_the_space_on_a_random_rollout():
                 env.reset()
     finally:
         env.close()
+
+
+def test_camera_raycast_backend_gives_the_oracle_ranges_without_rendering():
+    """depth_backend='raycast' casts the camera's beams: the oracle's ranges (same
+    beams, same camera eye) without an image, for fast camera-geometry training."""
+    oracle = NavEnv("env2", obs="camera")
+    fast = NavEnv("env2", obs="camera", depth_backend="raycast")
+    try:
+        o1, i1 = oracle.reset(seed=3)
+        o2, i2 = fast.reset(seed=3)
+        assert i2["rgb"] is None and fast.depth_backend is None
+        assert i2["ranges_m"] == pytest.approx(i1["ranges_m"], rel=0.015, abs=0.005)
+        close = []
+        for _ in range(15):
+            a = np.array([0.6, 0.4], dtype=np.float32)
+            o1, *_, i1 = oracle.step(a)
+            o2, *_, i2 = fast.step(a)
+            assert o2 in fast.observation_space and i2["position"] == i1["position"]
+            close.append(np.isclose(i2["ranges_m"], i1["ranges_m"], rtol=0.015, atol=0.005))
+        # a beam that grazes an obstacle's edge may hit in the image's pixel column and
+        # miss as an ideal ray (or back): at most one beam a step, rarely
+        close = np.array(close)
+        assert close.sum(axis=1).min() >= 9 and close.mean() > 0.97
+        assert np.abs(fast.beam_angles).max() < math.radians(40)
+    finally:
+        oracle.close()
+        fast.close()
