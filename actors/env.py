@@ -155,7 +155,8 @@ class NavEnv(gym.Env):
                               "provided by the actor process; pass it as NavEnv(depth_backend=...) "
                               "or use env.depth_backend='oracle'")
         return OracleDepth(cfg.n_beams, cfg.camera_hfov_deg, cfg.range_min_m, cfg.range_max_m,
-                           band=self.config.depth.row_band)
+                           band=self.config.depth.row_band,
+                           columns_per_beam=cfg.camera_columns_per_beam)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):

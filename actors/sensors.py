@@ -191,10 +191,11 @@ class OracleDepth:
     A stand-in until the depth service answers, and the upper bound to compare it with."""
 
     def __init__(self, n_beams: int, hfov_deg: float, range_min: float, range_max: float,
-                 band: int = 1):
+                 band: int = 1, columns_per_beam: int = 1):
         self.n_beams, self.hfov_deg, self.band = n_beams, hfov_deg, band
+        self.columns_per_beam = columns_per_beam
         self.range_min, self.range_max = range_min, range_max
 
     def ranges(self, rgb: np.ndarray, depth_gt: np.ndarray) -> np.ndarray:
         return depth_to_ranges(depth_gt, self.n_beams, self.hfov_deg, self.range_min,
-                               self.range_max, self.band)
+                               self.range_max, self.band, self.columns_per_beam)

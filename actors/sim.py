@@ -26,7 +26,7 @@ from actors.robot import (CAMERA_MOUNT_M, FLOOR, FLOOR_MASK, LASER_MOUNT_M, OBST
 from actors.scenario import Box, Cylinder, Scenario
 from actors.sensors import Camera, Laser, Lighting, cast_rays, laser_angles, sector_ray_angles
 from actors.textures import TEXTURE_NAMES, load_texture, make_pattern
-from protocol.camera import beam_angles
+from protocol.camera import column_angles, sector_columns
 from protocol.config import ConfigError, EnvSection
 
 GRAVITY = 9.81
@@ -247,8 +247,11 @@ class NavWorld:
         """True ranges along the camera's pseudo-laser beams (``protocol.camera``), cast
         from the camera of a robot at (x, y, yaw): the target a depth backend should hit."""
         cfg = self.cfg
-        return self.ranges_at(*self.camera_eye(x, y, yaw), yaw,
-                              beam_angles(cfg.n_beams, cfg.camera_width, cfg.camera_hfov_deg))
+        cols = sector_columns(cfg.n_beams, cfg.camera_width, cfg.camera_columns_per_beam)
+        rays = self.ranges_at(*self.camera_eye(x, y, yaw), yaw,
+                              column_angles(cols.reshape(-1), cfg.camera_width,
+                                            cfg.camera_hfov_deg))
+        return rays.reshape(cols.shape).min(axis=1)
 
     def close(self) -> None:
         """Disconnect the physics client (idempotent)."""

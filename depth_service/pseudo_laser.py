@@ -34,11 +34,14 @@ class PseudoLaser:
         n_beams: number of ranges per frame.
         range_min, range_max: clip limits in metres (the laser's).
         band: rows around the middle row; the minimum range over them is taken.
+        columns_per_beam: columns across each beam's sector; the minimum is taken
+            (``env.camera_columns_per_beam``, :func:`protocol.camera.sector_columns`).
         device: torch device of the forward pass.
     """
 
     def __init__(self, model: DepthNet, hfov_deg: float, n_beams: int, range_min: float,
-                 range_max: float, band: int = 1, device: torch.device | str = "cpu") -> None:
+                 range_max: float, band: int = 1, device: torch.device | str = "cpu",
+                 columns_per_beam: int = 1) -> None:
         if n_beams < 1:
             raise ValueError(f"n_beams must be >= 1, got {n_beams}")
         if not 0 <= range_min < range_max:
@@ -49,6 +52,7 @@ class PseudoLaser:
         self.model = model.to(self.device).eval()
         self.hfov_deg, self.n_beams, self.band = float(hfov_deg), int(n_beams), int(band)
         self.range_min, self.range_max = float(range_min), float(range_max)
+        self.columns_per_beam = int(columns_per_beam)
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         """uint8 frames (B, H, W, 3) or one (H, W, 3) -> float32 ranges (B, n) or (n,)."""
@@ -82,5 +86,6 @@ class PseudoLaser:
             disp_row = disp.amax(dim=1).cpu().numpy().astype(np.float32)
         # the band is already cut out: sample all of its rows
         ranges = depth_to_ranges(z, self.n_beams, self.hfov_deg, self.range_min,
-                                 self.range_max, band=self.band)
+                                 self.range_max, band=self.band,
+                                 columns_per_beam=self.columns_per_beam)
         return (ranges[0], disp_row[0]) if single else (ranges, disp_row)

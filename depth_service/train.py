@@ -261,14 +261,16 @@ def fit_scale(model: DepthNet, rgb: np.ndarray, depth: np.ndarray, *, batch_size
 
 def evaluate_depth(model: DepthNet, rgb: np.ndarray, depth: np.ndarray, hfov_deg: float,
                    n_beams: int, range_min: float = 0.12, range_max: float = 3.5, *,
-                   band: int = 1, true_ranges: np.ndarray | None = None,
+                   band: int = 1, columns_per_beam: int = 1,
+                   true_ranges: np.ndarray | None = None,
                    median_scaling: bool = False, batch_size: int = 16,
                    device: torch.device | str = "cpu") -> dict[str, Any]:
     """Image and pseudo-laser error of ``model`` on held-out frames.
 
     Args:
         rgb: uint8 (N, H, W, 3); depth: (N, H, W) true z-depth in metres.
-        hfov_deg, n_beams, range_min, range_max, band: the pseudo-laser's geometry
+        hfov_deg, n_beams, range_min, range_max, band, columns_per_beam: the
+            pseudo-laser's geometry
             (:class:`depth_service.pseudo_laser.PseudoLaser`).
         true_ranges: (N, n_beams) true laser ranges on the same rays, metres; by default
             they come from ``depth`` through :func:`protocol.camera.depth_to_ranges`
@@ -283,10 +285,12 @@ def evaluate_depth(model: DepthNet, rgb: np.ndarray, depth: np.ndarray, hfov_deg
     _check_dataset(rgb, depth)
     pred = predict_depth(model, rgb, batch_size=batch_size, device=device)
     # the same rays and clipping as PseudoLaser (it cuts the band out before inverting)
-    pred_ranges = depth_to_ranges(pred, n_beams, hfov_deg, range_min, range_max, band)
+    pred_ranges = depth_to_ranges(pred, n_beams, hfov_deg, range_min, range_max, band,
+                                  columns_per_beam)
     if true_ranges is None:  # a pixel without a finite depth is a beam without a return
         no_return = np.where(np.isfinite(depth), depth, np.inf)
-        true_ranges = depth_to_ranges(no_return, n_beams, hfov_deg, range_min, range_max, band)
+        true_ranges = depth_to_ranges(no_return, n_beams, hfov_deg, range_min, range_max, band,
+                                      columns_per_beam)
     true_ranges = np.clip(np.asarray(true_ranges, dtype=np.float32), range_min, range_max)
     if true_ranges.shape != pred_ranges.shape:
         raise ValueError(f"true_ranges must be (N, n_beams) = {pred_ranges.shape}, got "

@@ -83,6 +83,9 @@ class EnvSection:
     camera_height: int = _f(96, "camera image height, pixels", min=8, max=4096)
     camera_hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",
                                 min=10.0, max=170.0)
+    camera_columns_per_beam: int = _f(1, "image columns per pseudo-laser beam, spread "
+                                      "over its sector; each range is their minimum (the "
+                                      "camera's laser_rays_per_beam); paper: 1", min=1, max=64)
     depth_backend: str = _f("oracle", "camera-mode range source: the depth service over "
                             "Zenoh, the ground-truth 'oracle' depth row, or 'raycast': the "
                             "oracle's ranges cast as rays along the camera beams, no image "

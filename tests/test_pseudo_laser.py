@@ -11,7 +11,7 @@ import torch
 from depth_service import PseudoLaser, build_depth_net, predict_depth
 from depth_service.model import DepthNet
 from depth_service.train import evaluate_depth, fit_scale
-from protocol.camera import beam_angles, depth_to_ranges
+from protocol.camera import beam_angles, beam_columns, depth_to_ranges
 
 torch.set_num_threads(2)
 
@@ -130,6 +130,23 @@ def test_band_sees_a_thin_obstacle_the_middle_row_misses() -> None:
     cos = np.cos(column_angles(N_BEAMS, 64, HFOV))
     np.testing.assert_allclose(middle, np.minimum(3.0 / cos, R_MAX)[None].repeat(2, 0), rtol=1e-5)
     np.testing.assert_allclose(banded, (0.8 / cos)[None].repeat(2, 0), rtol=1e-5)
+
+
+def test_sector_columns_see_a_thin_obstacle_between_beam_columns() -> None:
+    """columns_per_beam: each range is the minimum over its sector's columns, in
+    depth_to_ranges and in the service's PseudoLaser path alike."""
+    depth = np.full((48, 64), 3.0, np.float32)
+    cols = beam_columns(N_BEAMS, 64)
+    gap = (int(cols[4]) + int(cols[5])) // 2  # between the two middle beam columns
+    depth[:, gap - 1:gap + 2] = 0.8  # 3 columns wide: 5 columns per 7 leave 2-column gaps
+    single = depth_to_ranges(depth, N_BEAMS, HFOV, R_MIN, R_MAX)
+    sector = depth_to_ranges(depth, N_BEAMS, HFOV, R_MIN, R_MAX, columns_per_beam=5)
+    assert single.min() > 2.9 and sector.shape == (N_BEAMS,)
+    assert sector[4:6].min() < 0.85 and np.all(sector <= single + 1e-6)
+    model = wall_model(3.0)
+    laser = PseudoLaser(model, HFOV, N_BEAMS, R_MIN, R_MAX, columns_per_beam=5)
+    assert laser.columns_per_beam == 5
+    assert laser(np.zeros((48, 64, 3), np.uint8)).shape == (N_BEAMS,)
 
 
 # --- scale fit and evaluation ----------------------------------------------------------------

@@ -260,3 +260,34 @@ def test_sector_rays_see_a_thin_pole_between_two_beams():
     assert seen[5][5] == pytest.approx(pole, abs=0.02)
     # away from the pole a sector is no nearer than its beam by more than the walls' slant
     assert np.all(seen[5] <= seen[1] + 1e-3)
+
+
+def test_camera_sector_columns_see_a_thin_pole_between_two_beam_columns():
+    """The camera's 10 beam columns over 128 pixels are 14 columns apart: a 3 cm pole
+    1 m straight ahead falls between the two middle ones. With
+    ``env.camera_columns_per_beam = 5`` each beam is the minimum over its sector, in the
+    rendered oracle and in the raycast alike."""
+    from actors.sensors import OracleDepth
+    from protocol.camera import sector_columns
+
+    cols = sector_columns(10, 128, 5)
+    assert cols.shape == (10, 5) and cols.min() == 0 and cols.max() == 127
+    assert sector_columns(10, 128, 1)[:, 0].tolist() == [127, 113, 99, 85, 71, 56, 42, 28, 14, 0]
+    scn = parse_scenario(room(cylinders=[{"center": [1.0 + CAMERA_MOUNT_M[0], 0.0],
+                                          "radius_m": 0.03, "height_m": 0.5}]), "pole-room")
+    seen = {}
+    for k in (1, 5):
+        cfg = RunConfig().env
+        cfg.camera_columns_per_beam = k
+        oracle = OracleDepth(cfg.n_beams, cfg.camera_hfov_deg, cfg.range_min_m,
+                             cfg.range_max_m, columns_per_beam=k)
+        with NavWorld(scn, cfg) as w:
+            w.reset(0.0, 0.0, 0.0)
+            settle(w)
+            pose = w.pose()
+            seen[k] = w.camera_beam_ranges(*pose)
+            rendered = oracle.ranges(*w.render_camera(*pose))
+            assert rendered[4:6] == pytest.approx(seen[k][4:6], rel=0.015, abs=0.005)
+    assert seen[1][4] > 1.5 and seen[1][5] > 1.5  # both beam columns pass beside it
+    assert seen[5][4] < 1.05 and seen[5][5] < 1.05
+    assert np.all(seen[5] <= seen[1] + 1e-3)

@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     def evaluate(idx: np.ndarray) -> dict[str, Any]:
         return evaluate_depth(model, data["rgb"][idx], data["depth"][idx], e.camera_hfov_deg,
                               e.n_beams, e.range_min_m, e.range_max_m, band=band,
+                              columns_per_beam=e.camera_columns_per_beam,
                               true_ranges=data["laser"][idx])
 
     everything = evaluate(np.arange(len(data["rgb"])))
@@ -123,7 +124,7 @@ def _pseudo_laser(model, rgb: np.ndarray, cfg, band: int, chunk: int = 32) -> np
 
     e = cfg.env
     laser = PseudoLaser(model, e.camera_hfov_deg, e.n_beams, e.range_min_m, e.range_max_m,
-                        band=band)
+                        band=band, columns_per_beam=e.camera_columns_per_beam)
     return np.concatenate([laser(rgb[i:i + chunk]) for i in range(0, len(rgb), chunk)])
 
 
