@@ -212,11 +212,17 @@ class NavEnv(gym.Env):
             reward, event, terminated = cfg.r_collision, "collision", True
         else:
             reward, event = cfg.c_r * (d0 - d1), "none"
+        ranges = self._ranges()
+        if event == "none" and cfg.c_near > 0.0:
+            # closer than near_m to what the sensor sees: a penalty growing linearly to
+            # c_near at contact (not the paper's; keeps a margin from walls and corners)
+            gap = cfg.near_m - float(ranges.min())
+            if gap > 0.0:
+                reward -= cfg.c_near * gap / cfg.near_m
         self._dist = d1
         truncated = not terminated and self._steps >= self.max_steps
         if truncated and event == "none":
             event = "timeout"
-        ranges = self._ranges()
         info = self._info(event, ranges)
         return self._observe(ranges), float(reward), terminated, truncated, info
 

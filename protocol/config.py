@@ -79,6 +79,9 @@ class EnvSection:
     r_arrive: float = _f(150.0, "reward on reaching a goal (paper)")
     r_collision: float = _f(-200.0, "reward on a collision (paper)")
     c_r: float = _f(500.0, "progress reward factor (paper)")
+    c_near: float = _f(0.0, "penalty per step when the nearest range is under near_m, "
+                       "growing linearly to c_near at 0 m; 0 = off (paper)", min=0.0)
+    near_m: float = _f(0.3, "distance under which c_near applies, m", min=0.01)
     camera_width: int = _f(128, "camera image width, pixels", min=8, max=4096)
     camera_height: int = _f(96, "camera image height, pixels", min=8, max=4096)
     camera_hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",

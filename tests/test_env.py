@@ -113,6 +113,28 @@ def test_collision_pays_r_collision_and_terminates(env1):
     assert terminated and not truncated
 
 
+def test_near_penalty_grows_as_the_nearest_range_shrinks():
+    """env.c_near (off by default, as in the paper): under near_m from what the sensor
+    sees, each step costs c_near * (near_m - nearest) / near_m on top of the progress."""
+    env = NavEnv("env1", c_near=5.0, near_m=0.3)
+    try:
+        env.reset(seed=0, options={"goal": (-3.0, 0.0)})
+        nearest = []
+        for gap in (0.40, 0.30, 0.25, 0.20, 0.15):  # robot front to the east wall, m
+            env.teleport(4.0 - BODY_X_M[1] - gap, 0.0, 0.0)
+            d_prev = env._dist
+            _, reward, terminated, _, info = env.step(STOP)  # stand still
+            near = float(info["ranges_m"].min())
+            progress = 500.0 * (d_prev - info["goal_distance"])
+            assert reward == pytest.approx(progress - 5.0 * max(0.0, 0.3 - near) / 0.3,
+                                           abs=1e-6)
+            assert not terminated and info["event"] == "none"
+            nearest.append(near)
+        assert nearest[0] > 0.3 > nearest[-1]
+    finally:
+        env.close()
+
+
 def test_time_limit_truncates_with_timeout():
     env = NavEnv("env1", max_episode_steps=5)
     try:

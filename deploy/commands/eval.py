@@ -29,8 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="observation source (default: the policy's training run's; "
                         "its other sensor settings, actors.evaluate.SENSOR_KEYS, are used "
                         "too unless --set)")
-    parser.add_argument("--depth", choices=("service", "oracle"), default="service",
-                        help="camera mode: the depth network service, or ground-truth depth")
+    parser.add_argument("--depth", choices=("service", "oracle", "raycast"), default="service",
+                        help="camera mode: the depth network service, ground-truth depth, "
+                             "or its ranges cast as rays (fast, no image)")
     parser.add_argument("--json", metavar="FILE", help="write the report here")
     parser.add_argument("--plot", metavar="FILE.png", help="draw the runs' paths here")
     add_config_arguments(parser)
