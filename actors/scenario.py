@@ -11,6 +11,7 @@ x east, y north, z up, with the arena centred on the origin.
 
 from __future__ import annotations
 
+import heapq
 import math
 import tomllib
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ import numpy as np
 from actors.textures import TEXTURE_NAMES
 
 WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
-BUILTIN_WORLDS = ("env1", "env2", "eval1", "eval2")
+BUILTIN_WORLDS = ("env1", "env2", "eval1", "eval2", "eval2-long")
 
 # Smallest distance from a destination / goal / start to any obstacle surface. The Burger
 # reaches 0.135 m from its origin to its farthest body corner, so 0.35 m leaves room to
@@ -195,6 +196,41 @@ def reachable(free: np.ndarray, seed: tuple[int, int]) -> np.ndarray:
         if np.array_equal(grown, out):
             return out
         out = grown
+
+
+def shortest_path_m(scn: Scenario, a: tuple[float, float], b: tuple[float, float],
+                    clearance_m: float = 0.12, res: float = 0.05) -> float:
+    """Length (m) of the shortest path from a to b that keeps ``clearance_m`` from every
+    obstacle (Dijkstra over the 8-connected :func:`free_grid`); ``inf`` if there is
+    none. What a perfect planner would drive: a lower bound for a policy's distance."""
+    free, xs, ys = free_grid(scn, clearance_m, res=res)
+    start, goal = cell_of(xs, ys, a), cell_of(xs, ys, b)
+    h, w = free.shape
+    moves = [(dr, dc, math.hypot(dr, dc) * res)
+             for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
+    best, queue = {start: 0.0}, [(0.0, start)]
+    while queue:
+        d, (r, c) = heapq.heappop(queue)
+        if (r, c) == goal:
+            return d
+        if d > best[(r, c)]:
+            continue
+        for dr, dc, step in moves:
+            nr, nc = r + dr, c + dc
+            if not (0 <= nr < h and 0 <= nc < w and free[nr, nc]):
+                continue
+            if d + step < best.get((nr, nc), math.inf):
+                best[(nr, nc)] = d + step
+                heapq.heappush(queue, (d + step, (nr, nc)))
+    return math.inf
+
+
+def shortest_route_m(scn: Scenario, clearance_m: float = 0.12) -> list[float]:
+    """:func:`shortest_path_m` of every leg of an evaluation route, start first (m)."""
+    if scn.route is None:
+        raise ValueError(f"{scn.name} is a training world: it has no route")
+    pts = [(scn.start.x, scn.start.y), *map(tuple, scn.route.destinations)]
+    return [shortest_path_m(scn, a, b, clearance_m) for a, b in zip(pts[:-1], pts[1:])]
 
 
 def cell_of(xs: np.ndarray, ys: np.ndarray, p: tuple[float, float]) -> tuple[int, int]:

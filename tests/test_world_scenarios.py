@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from actors.scenario import (BUILTIN_WORLDS, DESTINATION_CLEARANCE_M, ScenarioError, cell_of,
-                             free_grid, load_scenario, reachable, segment_clearance)
+                             free_grid, load_scenario, reachable, segment_clearance,
+                             shortest_path_m, shortest_route_m)
 from actors.robot import BODY_HALF_WIDTH_M
 
 GOOD = """
@@ -47,14 +48,14 @@ def test_training_worlds_are_8_by_8_and_env2_has_4_obstacles_near_the_start():
     assert all(math.dist(o, (s.x, s.y)) < 2.0 for o in obstacles)
 
 
-@pytest.mark.parametrize("name,length", [("eval1", 13.4), ("eval2", 19.3)])
+@pytest.mark.parametrize("name,length", [("eval1", 13.4), ("eval2", 19.3), ("eval2-long", 19.3)])
 def test_evaluation_routes_match_the_papers_straight_line_length(name, length):
     scn = load_scenario(name)
     assert len(scn.route.destinations) == 6
     assert scn.route_length_m == pytest.approx(length, rel=0.03)
 
 
-@pytest.mark.parametrize("name", ["eval1", "eval2"])
+@pytest.mark.parametrize("name", ["eval1", "eval2", "eval2-long"])
 def test_obstacles_stand_between_consecutive_destinations(name):
     """Driving straight from one destination to the next bumps into something, even
     0.25 m to either side of the line."""
@@ -69,7 +70,7 @@ def test_obstacles_stand_between_consecutive_destinations(name):
                 BODY_HALF_WIDTH_M, (a, b, offset)
 
 
-@pytest.mark.parametrize("name", ["eval1", "eval2"])
+@pytest.mark.parametrize("name", ["eval1", "eval2", "eval2-long"])
 def test_every_destination_is_reachable_with_room_to_spare(name):
     scn = load_scenario(name)
     free, xs, ys = free_grid(scn, DESTINATION_CLEARANCE_M)
@@ -77,6 +78,33 @@ def test_every_destination_is_reachable_with_room_to_spare(name):
     for d in scn.route.destinations:
         assert scn.clearance(np.array([d]))[0] >= DESTINATION_CLEARANCE_M
         assert region[cell_of(xs, ys, d)], d
+
+
+@pytest.mark.parametrize("name,shortest,paper", [("eval1", 16.3, 17.08), ("eval2", 22.4, 24.05),
+                                                 ("eval2-long", 30.5, None)])
+def test_the_shortest_route_is_no_longer_than_the_papers_robots_drove(name, shortest, paper):
+    """The paper's robots drove 17.08-17.50 m in scenario 1 and 24.05-25.99 m in
+    scenario 2 (its Tables I-II): a reconstruction whose shortest collision-free route
+    is longer cannot be the paper's world. eval2-long is such a one, kept as harder."""
+    legs = shortest_route_m(load_scenario(name), clearance_m=0.12)
+    assert sum(legs) == pytest.approx(shortest, abs=0.1)
+    if paper is not None:
+        assert sum(legs) < paper
+    else:
+        assert sum(legs) > 25.99
+
+
+def test_shortest_path_goes_round_a_wall_and_knows_when_there_is_none(tmp_path):
+    scn = load_scenario(write(tmp_path, GOOD))
+    # the 1 m box between start and goal: round it (longer than 3 m straight, < 3.6 m)
+    assert 3.0 < shortest_path_m(scn, (-1.5, 0.0), (1.5, 0.0)) < 3.6
+    assert shortest_path_m(scn, (-1.5, 0.0), (-1.0, 0.0)) == pytest.approx(0.5, abs=0.06)
+    walled = write(tmp_path, GOOD.replace("size_m = [0.4, 1.0, 0.5]", "size_m = [0.4, 2.9, 0.5]")
+                   .replace("[route]\ndestinations = [[1.5, 0.0]]", "[route]\ndestinations = [[-1.0, 0.0]]"))
+    walled = load_scenario(walled)
+    assert shortest_path_m(walled, (-1.5, 0.0), (1.5, 0.0), clearance_m=0.12) == math.inf
+    with pytest.raises(ValueError, match="training world"):
+        shortest_route_m(load_scenario("env1"))
 
 
 def test_eval2_is_more_cluttered_than_eval1():
