@@ -147,6 +147,11 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
     def mean(key: str) -> float:
         return float(np.mean([getattr(r, key) for r in results]))
 
+    shortest = None  # what a perfect planner drives (a fixed world only)
+    if world != VALIDATION_WORLD:
+        from actors.scenario import load_scenario, shortest_route_m
+
+        shortest = float(sum(shortest_route_m(load_scenario(world))))
     return {
         "world": world, "obs": cfg.env.obs, "algo": policy.algo,
         "policy_version": policy.version, "config_hash": policy.config_hash,
@@ -157,6 +162,7 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
         "final_return_mean": mean("final_return"),
         "travel_time_s_mean": mean("travel_time_s"),
         "travel_distance_m_mean": mean("travel_distance_m"),
+        "shortest_route_m": shortest,
         "seeds": "run i uses seed + i: laser noise "
                  f"{cfg.env.laser_noise_std_m} m and start jitter {cfg.env.start_jitter_m} m",
     }

@@ -69,7 +69,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"finished {result['finished_destinations_mean']:.2f} destinations on average, "
           f"{result['all_finished_runs']}/{result['n_runs']} runs all done; return "
           f"{result['final_return_mean']:.1f}, {result['travel_time_s_mean']:.1f} s, "
-          f"{result['travel_distance_m_mean']:.2f} m")
+          f"{result['travel_distance_m_mean']:.2f} m"
+          + (f" (shortest route {result['shortest_route_m']:.2f} m)"
+             if result.get("shortest_route_m") else ""))
     return 0
 
 
