@@ -58,7 +58,7 @@ for spec in "${POLICIES[@]}"; do
     --set "run.name=$name" --run-dir "$run" --quiet
   echo "$cmd" > "$run/command.txt"
   $ZENAV plot "$run" --out "$run/curve.png"
-  for scenario in eval1 eval2 rooms; do
+  for scenario in eval1 eval2 eval2-long rooms; do
     runs=$RUNS
     [[ $scenario == rooms ]] && runs=$VAL_RUNS
     $ZENAV eval --policy "$run/policy.npz" --obs "$obs" --world "$scenario" --runs "$runs" \

@@ -3,8 +3,8 @@
     python bench/results_table.py results/          # markdown on stdout
     python bench/results_table.py results/ --json   # the same figures as one JSON object
 
-Reads ``<folder>/<policy>/{summary.json,eval-eval1.json,eval-eval2.json,eval-rooms.json,
-command.txt}``
+Reads ``<folder>/<policy>/{summary.json,eval-eval1.json,eval-eval2.json,
+eval-eval2-long.json,eval-rooms.json,command.txt}``
 for each trained policy, ``<folder>/depth-eval.json`` and ``<folder>/bench-*.json``
 (each the output of a benchmark; its last JSON object is used). Missing pieces are
 shown as "-", so a partial run still gives a table.
@@ -29,11 +29,15 @@ PAPER = {
               ("paper: proposal (camera) + Env-1", 1, None, None, None),
               ("paper: baseline (laser) + Env-2", 6, 10548.76, 194, 24.05),
               ("paper: proposal (camera) + Env-2", 6, 10591.78, 157, 25.99)],
+    "eval2-long": [],  # zenav's harder variant of scenario 2: not in the paper
 }
+SCENARIOS = ("eval1", "eval2", "eval2-long", "rooms")
+# (camera policy, laser policy of the same recipe) compared on time and distance
+CAMERA_LASER_PAIRS = [("camera-env2", "laser-env2"), ("camera-env2-sector", "laser-env2-sector")]
 PAPER_MIN_PER_10K = 45.0
 # Shipped policies first, in the paper's order; other run folders follow by name.
 ORDER = ["laser-env1", "laser-env1-paper", "camera-env1", "laser-env2", "laser-env2-sector",
-         "camera-env2", "laser-env2-ddpg"]
+         "camera-env2", "camera-env2-sector", "laser-env2-ddpg"]
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -65,8 +69,12 @@ def _label(run: Path, summary: dict[str, Any] | None) -> str:
     extra = ""
     if env.get("random_layouts", 0.0):
         extra += f" + random layouts {env['random_layouts']:g}"
-    if env.get("laser_rays_per_beam", 1) > 1:  # what differs from the paper's recipe
-        extra += f" + {env['laser_rays_per_beam']} rays per beam"
+    if env.get("laser_rays_per_beam", 1) > 1 and summary["obs"] == "laser":
+        extra += f" + {env['laser_rays_per_beam']} rays per beam"  # differs from the paper
+    if env.get("camera_columns_per_beam", 1) > 1 and summary["obs"] == "camera":
+        extra += f" + {env['camera_columns_per_beam']} columns per beam"
+    if summary["obs"] == "camera" and env.get("depth_backend") == "raycast":
+        extra += " + trained on ray-cast camera ranges"
     if env.get("c_r", 500.0) != 500.0:
         extra += f" + c_r {env['c_r']:g}"
     if algo.get("gamma", 0.99) != 0.99:
@@ -83,8 +91,7 @@ def collect(folder: Path) -> dict[str, Any]:
         summary = _load(run / "summary.json")
         out["policies"][run.name] = {
             "label": _label(run, summary), "summary": summary,
-            "eval1": _load(run / "eval-eval1.json"), "eval2": _load(run / "eval-eval2.json"),
-            "rooms": _load(run / "eval-rooms.json"),
+            **{s: _load(run / f"eval-{s}.json") for s in SCENARIOS},
             "command": (run / "command.txt").read_text().strip()
             if (run / "command.txt").exists() else None}
     out["depth"] = _load(folder / "depth-eval.json")
@@ -123,19 +130,23 @@ def validation_table(data: dict[str, Any]) -> str:
 
 
 def camera_vs_laser(data: dict[str, Any]) -> str:
-    rows = ["| scenario | camera / laser time | camera / laser distance |", "|---|---|---|"]
+    rows = ["| camera policy / laser policy | scenario | camera / laser time "
+            "| camera / laser distance |", "|---|---|---|---|"]
     pols = data["policies"]
-    for scenario in ("eval1", "eval2"):
-        cam = pols.get("camera-env2", {}).get(scenario)
-        las = pols.get("laser-env2", {}).get(scenario)
-        if not (cam and las):
-            continue
-        if min(cam["all_finished_runs"] - cam["n_runs"], las["all_finished_runs"] - las["n_runs"]) < 0:
-            # time and distance until a failure compare nothing: only finished routes count
-            rows.append(f"| {scenario} | n/a: not every run finished | n/a |")
-        else:
-            rows.append(f"| {scenario} | {cam['travel_time_s_mean'] / las['travel_time_s_mean']:.2f} "
-                        f"| {cam['travel_distance_m_mean'] / las['travel_distance_m_mean']:.2f} |")
+    for camera, laser in CAMERA_LASER_PAIRS:
+        for scenario in ("eval1", "eval2"):
+            cam = pols.get(camera, {}).get(scenario)
+            las = pols.get(laser, {}).get(scenario)
+            if not (cam and las):
+                continue
+            pair = f"`{camera}` / `{laser}` | {scenario}"
+            if min(cam["all_finished_runs"] - cam["n_runs"],
+                   las["all_finished_runs"] - las["n_runs"]) < 0:
+                # time and distance until a failure compare nothing: only finished routes
+                rows.append(f"| {pair} | n/a: not every run finished | n/a |")
+            else:
+                rows.append(f"| {pair} | {cam['travel_time_s_mean'] / las['travel_time_s_mean']:.2f} "
+                            f"| {cam['travel_distance_m_mean'] / las['travel_distance_m_mean']:.2f} |")
     return "\n".join(rows)
 
 
@@ -176,6 +187,8 @@ def markdown(data: dict[str, Any]) -> str:
     return "\n\n".join([
         "### Scenario 1 (eval1)", scenario_table(data, "eval1"),
         "### Scenario 2 (eval2)", scenario_table(data, "eval2"),
+        ("### zenav's harder scenario 2 (eval2-long: doors far from the straight legs, "
+         "shortest route 30.5 m)"), scenario_table(data, "eval2-long"),
         ("### Validation: routes of 6 destinations in new random office layouts "
         "(`zenav eval --world rooms`)"), validation_table(data),
         "### Camera against laser (Env-2 policies)", camera_vs_laser(data),
