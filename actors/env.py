@@ -54,7 +54,8 @@ from gymnasium import spaces
 
 from actors.layouts import Reachable, room_layout
 from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
-from actors.sensors import DepthBackend, OracleDepth
+from actors.scan_memory import ScanMemory
+from actors.sensors import DepthBackend, OracleDepth, laser_angles
 from actors.sim import NavWorld
 from protocol.camera import beam_angles
 from protocol.config import ConfigError, RunConfig, apply_table
@@ -135,6 +136,12 @@ class NavEnv(gym.Env):
                              0.0)
         self._inv_range = np.float32(1.0 / cfg.range_max_m)
         self._camera = cfg.obs == "camera"
+        self._memory: ScanMemory | None = None  # camera + odometry -> a laser-like scan
+        if self._camera and cfg.camera_memory_s > 0.0:
+            self._memory = ScanMemory(
+                beam_angles(n, cfg.camera_width, cfg.camera_hfov_deg), cfg.camera_hfov_deg,
+                laser_angles(n, cfg.fov_deg), cfg.range_min_m, cfg.range_max_m,
+                cfg.camera_memory_s, cfg.control_dt_s)
         self._obs = np.zeros(n + 4, dtype=np.float32)
         self._last_rgb: np.ndarray | None = None
         self._goal = (0.0, 0.0)
@@ -178,6 +185,8 @@ class NavEnv(gym.Env):
             self._goal = self._next_goal()
         self._prev_action = self._stop_action
         self._dist = math.hypot(self._goal[0] - x, self._goal[1] - y)
+        if self._memory is not None:
+            self._memory.reset()
         ranges = self._ranges()
         return self._observe(ranges), self._info("none", ranges)
 
@@ -243,18 +252,24 @@ class NavEnv(gym.Env):
     def _ranges(self) -> np.ndarray:
         if not self._camera:
             return self.world.scan(self.np_random)
+        r = np.clip(self._camera_ranges(), self.cfg.range_min_m, self.cfg.range_max_m)
+        if self._memory is not None:  # the camera's view plus what it saw recently
+            return self._memory.update(r, self.world.pose())
+        return r.astype(np.float32, copy=False)
+
+    def _camera_ranges(self) -> np.ndarray:
         if self.depth_backend is None:  # raycast: the oracle's ranges without an image
             r = self.world.camera_beam_ranges(*self.world.pose())
             if self.cfg.laser_noise_std_m > 0.0:
                 r = r + self.np_random.normal(0.0, self.cfg.laser_noise_std_m, len(r))
-            return np.clip(r, self.cfg.range_min_m, self.cfg.range_max_m).astype(np.float32)
+            return r
         rgb, depth = self.world.camera_frame()
         self._last_rgb = rgb
         r = np.asarray(self.depth_backend.ranges(rgb, depth), dtype=np.float32)
         if r.shape != (self.cfg.n_beams,) or not np.isfinite(r).all():
             raise ValueError(f"depth backend {type(self.depth_backend).__name__} returned "
                              f"{r!r}; expected {self.cfg.n_beams} finite ranges")
-        return np.clip(r, self.cfg.range_min_m, self.cfg.range_max_m)
+        return r
 
     def _observe(self, ranges: np.ndarray) -> np.ndarray:
         n, o = self.cfg.n_beams, self._obs
@@ -329,12 +344,16 @@ class NavEnv(gym.Env):
         re-measured so that the move itself earns no progress reward."""
         self.world.teleport(x, y, yaw)
         self._pose = (x, y, yaw)
+        if self._memory is not None:  # odometry does not follow a teleport
+            self._memory.reset()
         self._dist = math.hypot(self._goal[0] - x, self._goal[1] - y)
 
     @property
     def beam_angles(self) -> np.ndarray:
         """Angles (rad, float64 (n,), right to left, relative to the heading) of the
         ranges in the observation: the laser's, or the camera beams' in camera mode."""
+        if self._memory is not None:
+            return self._memory.laser_angles.copy()
         if self._camera:
             c = self.cfg
             return beam_angles(c.n_beams, c.camera_width, c.camera_hfov_deg)

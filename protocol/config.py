@@ -89,6 +89,11 @@ class EnvSection:
     camera_columns_per_beam: int = _f(1, "image columns per pseudo-laser beam, spread "
                                       "over its sector; each range is their minimum (the "
                                       "camera's laser_rays_per_beam); paper: 1", min=1, max=64)
+    camera_memory_s: float = _f(0.0, "camera mode: remember the camera's hits for this "
+                                "long (odometry frame) and observe a laser-like scan over "
+                                "fov_deg, each beam the nearest point in its sector "
+                                "(actors/scan_memory.py); 0 = the camera's own beams (paper)",
+                                min=0.0, max=60.0)
     depth_backend: str = _f("oracle", "camera-mode range source: the depth service over "
                             "Zenoh, the ground-truth 'oracle' depth row, or 'raycast': the "
                             "oracle's ranges cast as rays along the camera beams, no image "
