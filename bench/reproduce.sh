@@ -32,12 +32,17 @@ fi
 steps() { if (( SCALE )); then echo "$1"; else echo 1500; fi; }
 RANDOM_LAYOUTS="--set env.random_layouts=0.75"
 
-# name | world | obs | algo | env steps | extra zenav up arguments. The steps are those of
-# the shipped policies (camera-env2 was stopped at 113,850 steps by the time budget).
+# name | world | obs | algo | env steps | extra zenav up arguments | init | select.
+# The steps are those of the shipped policies (camera-env2 was stopped at 113,850 steps
+# by the time budget). init: start from that earlier policy's newest checkpoint
+# (networks, optimisers, replay buffer: transfer from laser to camera). select: ship the
+# checkpoint that does best on validation routes (bench/select_checkpoint.py), not the last.
+CAMERA_MEMORY="--set env.depth_backend=raycast --set env.camera_memory_s=4 --set env.camera_columns_per_beam=5 --set env.laser_noise_std_m=0.03"
 POLICIES=(
   "laser-env2|env2|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS"
   "camera-env2|env2|camera|sac|$(steps 113850)|$RANDOM_LAYOUTS"
   "laser-env2-sector|env2|laser|sac|$(steps 400000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
+  "camera-env2-sector|env2|camera|sac|$(steps 250000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995 $CAMERA_MEMORY --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|laser-env2-sector|select"
   "laser-env2-ddpg|env2|laser|ddpg|$(steps 100000)|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
   "laser-env1|env1|laser|sac|$(steps 60000)|$RANDOM_LAYOUTS"
   "laser-env1-paper|env1|laser|sac|$(steps 60000)|"
@@ -48,16 +53,27 @@ POLICIES=(
 (( QUICK )) && POLICIES=("${POLICIES[@]:0:2}")
 
 for spec in "${POLICIES[@]}"; do
-  IFS='|' read -r name world obs algo steps extra <<<"$spec"
+  IFS='|' read -r name world obs algo steps extra init select <<<"$spec"
   run="$OUT/$name"
   rm -rf "$run"
   cmd="zenav up --world $world --obs $obs --algo $algo --steps $steps $extra"
+  if [[ -n "${init:-}" ]]; then
+    mkdir -p "$run/checkpoints"
+    # shellcheck disable=SC2012  # checkpoint names sort by update count
+    cp "$(ls "$OUT/$init"/checkpoints/ckpt-*.pt | tail -1)" "$run/checkpoints/"
+    cmd="$cmd  (run folder seeded with $init's newest checkpoint)"
+  fi
   echo "== $name: $cmd"
   # shellcheck disable=SC2086  # $extra holds several arguments
   $ZENAV up --world "$world" --obs "$obs" --algo "$algo" --steps "$steps" $extra \
     --set "run.name=$name" --run-dir "$run" --quiet
   echo "$cmd" > "$run/command.txt"
   $ZENAV plot "$run" --out "$run/curve.png"
+  if [[ -n "${select:-}" ]]; then
+    mv "$run/policy.npz" "$run/policy-last.npz"
+    $PY bench/select_checkpoint.py "$run" --runs 16 --eval-arg=--depth --eval-arg=raycast \
+      --json "$run/selection.json" --export "$run/policy.npz"
+  fi
   for scenario in eval1 eval2 eval2-long rooms; do
     runs=$RUNS
     [[ $scenario == rooms ]] && runs=$VAL_RUNS

@@ -73,6 +73,8 @@ def _label(run: Path, summary: dict[str, Any] | None) -> str:
         extra += f" + {env['laser_rays_per_beam']} rays per beam"  # differs from the paper
     if env.get("camera_columns_per_beam", 1) > 1 and summary["obs"] == "camera":
         extra += f" + {env['camera_columns_per_beam']} columns per beam"
+    if env.get("camera_memory_s", 0.0) and summary["obs"] == "camera":
+        extra += f" + {env['camera_memory_s']:g} s scan memory"
     if summary["obs"] == "camera" and env.get("depth_backend") == "raycast":
         extra += " + trained on ray-cast camera ranges"
     if env.get("c_r", 500.0) != 500.0:
