@@ -45,6 +45,7 @@ POLICIES=(
   "camera-env2-sector|env2|camera|sac|$(steps 250000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995 $CAMERA_MEMORY --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|laser-env2-sector|select"
   "laser-env2-ddpg|env2|laser|ddpg|$(steps 100000)|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
   "laser-env1|env1|laser|sac|$(steps 60000)|$RANDOM_LAYOUTS"
+  "laser-env1-sector|env1|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=60||select"
   "laser-env1-paper|env1|laser|sac|$(steps 60000)|"
   "camera-env1|env1|camera|sac|$(steps 30000)|"
 )
