@@ -38,6 +38,15 @@ WHEEL_MASK = FLOOR
 RAY_HIT_MASK = FLOOR | OBSTACLE
 
 
+def mount_position(x: float, y: float, yaw: float,
+                   mount: tuple[float, float, float]) -> tuple[float, float, float]:
+    """World position (m) of a sensor fixed at ``mount`` (robot frame, m) on a robot at
+    (x, y, yaw): the laser's or the camera's origin."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    mx, my, mz = mount
+    return x + c * mx - s * my, y + s * mx + c * my, mz
+
+
 def wheel_speeds(v: float, w: float) -> tuple[float, float]:
     """Left and right wheel angular speeds (rad/s) for body speeds v (m/s), w (rad/s)."""
     half = w * WHEEL_SEPARATION_M / 2.0

@@ -17,7 +17,16 @@ import math
 
 import numpy as np
 
-from actors.robot import CAMERA_MOUNT_M, LASER_MOUNT_M
+from actors.robot import CAMERA_MOUNT_M, LASER_MOUNT_M, mount_position
+
+
+def _bearings(points: np.ndarray, origin: tuple[float, ...], yaw: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (m) and bearing (rad in [-pi, pi), relative to ``yaw``) of (P, 2) points
+    seen from ``origin`` (its x, y)."""
+    rel = points - np.asarray(origin[:2])
+    bearing = np.arctan2(rel[:, 1], rel[:, 0]) - yaw
+    return np.hypot(rel[:, 0], rel[:, 1]), (bearing + math.pi) % (2 * math.pi) - math.pi
 
 
 class ScanMemory:
@@ -56,16 +65,11 @@ class ScanMemory:
         """Take one camera reading at robot ``pose`` (x, y, yaw: m, m, rad); return the
         float32 (n,) scan in metres, right to left."""
         x, y, yaw = pose
-        c, s = math.cos(yaw), math.sin(yaw)
-        eye = np.array([x + c * CAMERA_MOUNT_M[0] - s * CAMERA_MOUNT_M[1],
-                        y + s * CAMERA_MOUNT_M[0] + c * CAMERA_MOUNT_M[1]])
+        eye = np.array(mount_position(x, y, yaw, CAMERA_MOUNT_M)[:2])
         # forget the old and what the camera sees now
         keep = self._age < self.max_age
         if len(self._points):
-            rel = self._points - eye
-            bearing = np.arctan2(rel[:, 1], rel[:, 0]) - yaw
-            bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
-            keep &= np.abs(bearing) > self.half_view
+            keep &= np.abs(_bearings(self._points, eye, yaw)[1]) > self.half_view
         r = np.asarray(ranges, dtype=np.float64)
         hit = r < self.range_max - 1e-6
         a = yaw + self.camera_angles[hit]
@@ -75,15 +79,10 @@ class ScanMemory:
         return self._scan(x, y, yaw)
 
     def _scan(self, x: float, y: float, yaw: float) -> np.ndarray:
-        c, s = math.cos(yaw), math.sin(yaw)
-        origin = np.array([x + c * LASER_MOUNT_M[0] - s * LASER_MOUNT_M[1],
-                           y + s * LASER_MOUNT_M[0] + c * LASER_MOUNT_M[1]])
         out = np.full(len(self.laser_angles), self.range_max)
         if len(self._points):
-            rel = self._points - origin
-            dist = np.hypot(rel[:, 0], rel[:, 1])
-            bearing = np.arctan2(rel[:, 1], rel[:, 0]) - yaw
-            bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+            dist, bearing = _bearings(self._points, mount_position(x, y, yaw, LASER_MOUNT_M),
+                                      yaw)
             inside = (bearing[None, :] >= self._lo[:, None]) & (bearing[None, :] <= self._hi[:, None])
             out = np.minimum(out, np.where(inside, dist[None, :], np.inf).min(axis=1))
         return np.clip(out, self.range_min, self.range_max).astype(np.float32)

@@ -22,7 +22,7 @@ from pybullet_utils.bullet_client import BulletClient
 
 from actors.meshes import box_mesh, cylinder_mesh, floor_mesh
 from actors.robot import (CAMERA_MOUNT_M, FLOOR, FLOOR_MASK, LASER_MOUNT_M, OBSTACLE,
-                          OBSTACLE_MASK, Burger)
+                          OBSTACLE_MASK, Burger, mount_position)
 from actors.scenario import Box, Cylinder, Scenario
 from actors.sensors import Camera, Laser, Lighting, cast_rays, laser_angles, sector_ray_angles
 from actors.textures import TEXTURE_NAMES, load_texture, make_pattern
@@ -214,9 +214,7 @@ class NavWorld:
 
     def camera_eye(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:
         """World position of the camera for a robot at (x, y, yaw)."""
-        mx, my, mz = CAMERA_MOUNT_M
-        c, s = math.cos(yaw), math.sin(yaw)
-        return x + c * mx - s * my, y + s * mx + c * my, mz
+        return mount_position(x, y, yaw, CAMERA_MOUNT_M)
 
     def camera_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """RGB (H, W, 3) uint8 and true z-depth (H, W) float32 (m) from the robot's camera."""
@@ -238,10 +236,8 @@ class NavWorld:
 
     def laser_at(self, x: float, y: float, yaw: float) -> np.ndarray:
         """Noise-free laser scan of a robot standing at (x, y, yaw)."""
-        mx, my, mz = LASER_MOUNT_M
-        c, s = math.cos(yaw), math.sin(yaw)
-        return self.laser.beams(self.ranges_at(x + c * mx - s * my, y + s * mx + c * my,
-                                               mz, yaw, self.laser.ray_angles))
+        return self.laser.beams(self.ranges_at(*mount_position(x, y, yaw, LASER_MOUNT_M),
+                                               yaw, self.laser.ray_angles))
 
     def camera_beam_ranges(self, x: float, y: float, yaw: float) -> np.ndarray:
         """True ranges along the camera's pseudo-laser beams (``protocol.camera``), cast
