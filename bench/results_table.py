@@ -70,14 +70,16 @@ def _label(run: Path, summary: dict[str, Any] | None) -> str:
     extra = ""
     if env.get("random_layouts", 0.0):
         extra += f" + random layouts {env['random_layouts']:g}"
-    if env.get("laser_rays_per_beam", 1) > 1 and summary["obs"] == "laser":
-        extra += f" + {env['laser_rays_per_beam']} rays per beam"  # differs from the paper
-    if env.get("camera_columns_per_beam", 1) > 1 and summary["obs"] == "camera":
-        extra += f" + {env['camera_columns_per_beam']} columns per beam"
-    if env.get("camera_memory_s", 0.0) and summary["obs"] == "camera":
-        extra += f" + {env['camera_memory_s']:g} s scan memory"
-    if summary["obs"] == "camera" and env.get("depth_backend") == "raycast":
-        extra += " + trained on ray-cast camera ranges"
+    # what differs from the paper's sensor, for the sensor the policy uses
+    if summary["obs"] == "laser" and env.get("laser_rays_per_beam", 1) > 1:
+        extra += f" + {env['laser_rays_per_beam']} rays per beam"
+    if summary["obs"] == "camera":
+        if env.get("camera_columns_per_beam", 1) > 1:
+            extra += f" + {env['camera_columns_per_beam']} columns per beam"
+        if env.get("camera_memory_s", 0.0):
+            extra += f" + {env['camera_memory_s']:g} s scan memory"
+        if env.get("depth_backend") == "raycast":
+            extra += " + trained on ray-cast camera ranges"
     if env.get("c_r", 500.0) != 500.0:
         extra += f" + c_r {env['c_r']:g}"
     if algo.get("gamma", 0.99) != 0.99:
