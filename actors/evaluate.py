@@ -147,7 +147,7 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
     def mean(key: str) -> float:
         return float(np.mean([getattr(r, key) for r in results]))
 
-    shortest = None  # what a perfect planner drives (a fixed world only)
+    shortest = None  # the grid planner's route (a fixed world only)
     if world != VALIDATION_WORLD:
         from actors.scenario import load_scenario, shortest_route_m
 

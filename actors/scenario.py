@@ -202,7 +202,9 @@ def shortest_path_m(scn: Scenario, a: tuple[float, float], b: tuple[float, float
                     clearance_m: float = 0.12, res: float = 0.05) -> float:
     """Length (m) of the shortest path from a to b that keeps ``clearance_m`` from every
     obstacle (Dijkstra over the 8-connected :func:`free_grid`); ``inf`` if there is
-    none. What a perfect planner would drive: a lower bound for a policy's distance."""
+    none. The reference a policy's distance is read against, not a strict lower bound:
+    the 8-connected grid makes paths up to 8 % longer than the free-space shortest
+    path, and a policy's leg ends ``env.goal_tolerance_m`` short of b."""
     free, xs, ys = free_grid(scn, clearance_m, res=res)
     start, goal = cell_of(xs, ys, a), cell_of(xs, ys, b)
     h, w = free.shape

@@ -45,7 +45,7 @@ def test_eval_on_a_shipped_policy(tmp_path):
             "collision", "time-out")
     # Return = 150 per destination + 500 x straight-line progress (+ -200 on a collision).
     assert report["final_return_mean"] <= 6 * 150 + 500 * 14
-    assert report["shortest_route_m"] == pytest.approx(16.3, abs=0.1)  # a perfect planner's
+    assert report["shortest_route_m"] == pytest.approx(16.3, abs=0.1)  # the grid planner's
     for run in report["runs"]:
         if run["outcome"] == "done":
             assert run["travel_distance_m"] > report["shortest_route_m"] - 0.2 * 6
