@@ -72,7 +72,7 @@ for spec in "${POLICIES[@]}"; do
   $ZENAV plot "$run" --out "$run/curve.png"
   if [[ -n "${select:-}" ]]; then
     mv "$run/policy.npz" "$run/policy-last.npz"
-    $PY bench/select_checkpoint.py "$run" --runs 16 --eval-arg=--depth --eval-arg=raycast \
+    $PY bench/select_checkpoint.py "$run" --runs 16 --jobs 2 --eval-arg=--depth --eval-arg=raycast \
       --json "$run/selection.json" --export "$run/policy.npz"
   fi
   for scenario in eval1 eval2 eval2-long rooms; do

@@ -1,6 +1,7 @@
 """Pick a run's best checkpoint on validation routes, never on the evaluation offices.
 
-    python bench/select_checkpoint.py CKPT_OR_DIR_OR_RUN_DIR... [--runs 6] [--json FILE] [--export FILE.npz]
+    python bench/select_checkpoint.py CKPT_OR_DIR_OR_RUN_DIR... [--runs 6] [--jobs 1]
+        [--json FILE] [--export FILE.npz]
 
 Every checkpoint (``.pt`` files, or every ``ckpt-*.pt`` in the folders given) is driven
 with ``zenav eval --world rooms --runs N``: N routes of 6 destinations in new random
@@ -8,7 +9,10 @@ office layouts (``actors.layouts.room_route``), the same N for every checkpoint.
 score is the mean of finished destinations (ties: fewer collisions, then shorter time).
 SAC's deterministic policy moves a lot between checkpoints on unseen worlds, so picking
 on held-out validation routes is worth its few minutes. Prints a table and one JSON
-object; ``--export`` writes the winner as an exported policy (``.npz``).
+object; ``--export`` writes the winner as an exported policy (``.npz``). ``--jobs N``
+validates N checkpoints at once (each ``zenav eval`` is its own process with its own
+loopback router, so they do not see each other): worth it with the depth network in
+the loop, which takes minutes per checkpoint on one core.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import json
 import subprocess
 import sys
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 
@@ -56,23 +61,29 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("paths", nargs="+", type=Path, help="checkpoints or folders of them")
     ap.add_argument("--runs", type=int, default=6, help="validation routes per checkpoint")
+    ap.add_argument("--jobs", type=int, default=1, help="checkpoints validated at once")
     ap.add_argument("--json", metavar="FILE", help="also write the result here")
     ap.add_argument("--export", metavar="FILE.npz", help="write the best as a policy file")
     ap.add_argument("--eval-arg", action="append", default=[],
                     help="extra argument for zenav eval (repeatable), e.g. --eval-arg=--depth")
     args = ap.parse_args(argv)
-    rows = []
-    for ckpt in checkpoints(args.paths):
+    if args.runs < 1 or args.jobs < 1:
+        ap.error("--runs and --jobs must be at least 1")
+
+    def row(ckpt: Path) -> dict:
         rep = validate(ckpt, args.runs, args.eval_arg)
-        rows.append({"checkpoint": str(ckpt), "updates": rep["policy_version"],
-                     "finished_destinations_mean": rep["finished_destinations_mean"],
-                     "all_finished_runs": rep["all_finished_runs"],
-                     "collisions": -score(rep)[1], "travel_time_s_mean": rep["travel_time_s_mean"],
-                     "score": score(rep)})
-        r = rows[-1]
+        r = {"checkpoint": str(ckpt), "updates": rep["policy_version"],
+             "finished_destinations_mean": rep["finished_destinations_mean"],
+             "all_finished_runs": rep["all_finished_runs"],
+             "collisions": -score(rep)[1], "travel_time_s_mean": rep["travel_time_s_mean"],
+             "score": score(rep)}
         print(f"{ckpt.name}: {r['finished_destinations_mean']:.2f} destinations, "
               f"{r['all_finished_runs']}/{args.runs} all done, {r['collisions']} collisions",
               file=sys.stderr, flush=True)
+        return r
+
+    with ThreadPoolExecutor(args.jobs) as pool:  # threads: each waits on a child process
+        rows = list(pool.map(row, checkpoints(args.paths)))
     best = max(rows, key=lambda r: r["score"])
     result = {"runs_per_checkpoint": args.runs, "checkpoints": rows, "best": best["checkpoint"],
               "best_finished_destinations_mean": best["finished_destinations_mean"]}

@@ -122,3 +122,45 @@ def test_evaluation_uses_the_training_runs_sensor(tmp_path):
     assert mine.env.laser_rays_per_beam == 3
     _, _, shipped = _load_policy("laser-env2-sector")
     assert shipped["laser_rays_per_beam"] == 5 and shipped["obs"] == "laser"
+
+
+def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
+    """``bench/select_checkpoint.py`` drives every checkpoint of a run folder on the same
+    validation routes (two at once with ``--jobs 2``) and exports the best one."""
+    import torch
+
+    from learner import make_agent
+    from learner.checkpoint import checkpoint_path, save_checkpoint
+    from protocol.config import RunConfig
+    from protocol.policy import ExportedPolicy
+    from protocol.spaces import ACT_DIM, obs_dim
+
+    cfg = RunConfig()
+    for updates in (0, 100):  # two different untrained policies
+        torch.manual_seed(updates)
+        agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
+        agent.updates = updates
+        save_checkpoint(checkpoint_path(tmp_path, updates), agent, None, {}, cfg)
+    out, exported = tmp_path / "sel.json", tmp_path / "best.npz"
+    script = [sys.executable, "bench/select_checkpoint.py"]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(
+        [*script, str(tmp_path), "--runs", "1", "--jobs", "2", "--json", str(out),
+         "--export", str(exported)], cwd=root, capture_output=True, text=True, timeout=300,
+        check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    rows = result["checkpoints"]
+    assert [r["updates"] for r in rows] == [0, 100] and result["runs_per_checkpoint"] == 1
+    best = max(rows, key=lambda r: r["score"])
+    assert result["best"] == best["checkpoint"]
+    assert ExportedPolicy.load(exported).version == best["updates"]
+    for r in rows:
+        assert 0 <= r["finished_destinations_mean"] <= 6 and r["travel_time_s_mean"] >= 0
+    (tmp_path / "checkpoints" / "ckpt-0000000200.pt").write_bytes(b"torn")
+    proc = subprocess.run([*script, str(tmp_path), "--runs", "1"], cwd=root,
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode != 0 and "not a readable checkpoint" in proc.stderr
+    proc = subprocess.run([*script, str(tmp_path), "--jobs", "0"], cwd=root,
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode != 0 and "--jobs must be at least 1" in proc.stderr
