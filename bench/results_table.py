@@ -37,8 +37,7 @@ CAMERA_LASER_PAIRS = [("camera-env2", "laser-env2"), ("camera-env2-sector", "las
 PAPER_MIN_PER_10K = 45.0
 # Shipped policies first, in the paper's order; other run folders follow by name.
 ORDER = ["laser-env1", "laser-env1-sector", "laser-env1-paper", "camera-env1", "laser-env2",
-         "laser-env2-sector",
-         "camera-env2", "camera-env2-sector", "laser-env2-ddpg"]
+         "laser-env2-sector", "camera-env2", "camera-env2-sector", "laser-env2-ddpg"]
 
 
 def _load(path: Path) -> dict[str, Any] | None:

@@ -72,11 +72,11 @@ def main(argv: list[str] | None = None) -> int:
 
     def row(ckpt: Path) -> dict:
         rep = validate(ckpt, args.runs, args.eval_arg)
+        s = score(rep)
         r = {"checkpoint": str(ckpt), "updates": rep["policy_version"],
              "finished_destinations_mean": rep["finished_destinations_mean"],
-             "all_finished_runs": rep["all_finished_runs"],
-             "collisions": -score(rep)[1], "travel_time_s_mean": rep["travel_time_s_mean"],
-             "score": score(rep)}
+             "all_finished_runs": rep["all_finished_runs"], "collisions": -s[1],
+             "travel_time_s_mean": rep["travel_time_s_mean"], "score": s}
         print(f"{ckpt.name}: {r['finished_destinations_mean']:.2f} destinations, "
               f"{r['all_finished_runs']}/{args.runs} all done, {r['collisions']} collisions",
               file=sys.stderr, flush=True)

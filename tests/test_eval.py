@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -143,7 +144,7 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
         save_checkpoint(checkpoint_path(tmp_path, updates), agent, None, {}, cfg)
     out, exported = tmp_path / "sel.json", tmp_path / "best.npz"
     script = [sys.executable, "bench/select_checkpoint.py"]
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = Path(__file__).resolve().parents[1]
     proc = subprocess.run(
         [*script, str(tmp_path), "--runs", "1", "--jobs", "2", "--json", str(out),
          "--export", str(exported)], cwd=root, capture_output=True, text=True, timeout=300,
