@@ -11,7 +11,9 @@ laser noise (``env.laser_noise_std_m``, 1 cm unless set) and the start jitter
 ``world = "rooms"`` is validation: run i drives a route of 6 destinations in a new random
 office-like layout (:func:`actors.layouts.room_route`, seeded by VALIDATION_SEED and
 seed + i), drawn from the training distribution but never trained on. Use it to compare
-checkpoints without touching the evaluation offices.
+checkpoints without touching the evaluation offices. ``world = "offices"`` is validation
+built like the offices themselves: three rooms, every leg 1.5-4.5 m with its straight
+line blocked and a detour of at most 1.4 times it (``room_route(offices=True)``).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ SHIPPED = Path(__file__).parent / "policies"
 
 EVAL_NOISE_STD_M = 0.01  # laser noise of the evaluation runs (1 cm, LDS-01 class)
 EVAL_START_JITTER_M = 0.05  # start position jitter between runs
-VALIDATION_WORLD = "rooms"
+VALIDATION_WORLDS = ("rooms", "offices")  # a new random layout per run
 VALIDATION_SEED = 20261213  # keeps validation layouts apart from the actors' training draws
 
 
@@ -95,8 +97,9 @@ def run_once(env, policy: ExportedPolicy, seed: int) -> RunResult:
 def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
              depth_backend: Any = None, seed: int = 0, progress: bool = False
              ) -> tuple[dict[str, Any], list[RunResult]]:
-    """``runs`` runs of ``policy`` on ``world`` (``"rooms"``: a new validation layout
-    per run, :func:`validation_route`); returns the JSON report and the runs."""
+    """``runs`` runs of ``policy`` on ``world`` (``"rooms"`` or ``"offices"``: a new
+    validation layout per run, :func:`validation_route`); returns the JSON report and
+    the runs."""
     from actors.env import NavEnv
 
     if runs < 1:
@@ -105,14 +108,14 @@ def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
     def make_env(w: Any) -> NavEnv:
         return NavEnv(world=w, obs=cfg.env.obs, config=cfg, depth_backend=depth_backend)
 
-    fixed = None if world == VALIDATION_WORLD else make_env(world)
+    fixed = None if world in VALIDATION_WORLDS else make_env(world)
     try:
         if fixed is not None and not fixed.scenario.is_evaluation:
             raise ValueError(f"world {world!r} has no destination route; evaluation needs "
                              f"an evaluation world (eval1, eval2 or a file with [route])")
         results = []
         for i in range(runs):
-            env = fixed if fixed is not None else make_env(validation_route(seed + i))
+            env = fixed if fixed is not None else make_env(validation_route(seed + i, world))
             try:
                 if policy.obs_dim != env.observation_space.shape[0]:
                     raise PolicyError(f"policy expects {policy.obs_dim} observations, the "
@@ -135,11 +138,16 @@ def _print_run(r: RunResult, i: int, runs: int) -> None:
           f"{r.travel_distance_m:.2f} m, {r.outcome}", flush=True)
 
 
-def validation_route(seed: int):
-    """The validation scenario of run seed ``seed`` (``world = "rooms"``)."""
+def validation_route(seed: int, world: str = "rooms"):
+    """The validation scenario of run seed ``seed`` on ``world`` (one of
+    VALIDATION_WORLDS)."""
     from actors.layouts import room_route
 
-    return room_route(np.random.default_rng([VALIDATION_SEED, seed]))
+    if world not in VALIDATION_WORLDS:
+        raise ValueError(f"{world!r} is not a validation world ({', '.join(VALIDATION_WORLDS)})")
+    offices = world == "offices"
+    return room_route(np.random.default_rng([VALIDATION_SEED + offices, seed]),
+                      name=f"{world}-route", offices=offices)
 
 
 def report(results: list[RunResult], world: str, policy: ExportedPolicy,
@@ -148,7 +156,7 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
         return float(np.mean([getattr(r, key) for r in results]))
 
     shortest = None  # the grid planner's route (a fixed world only)
-    if world != VALIDATION_WORLD:
+    if world not in VALIDATION_WORLDS:
         from actors.scenario import load_scenario, shortest_route_m
 
         shortest = float(sum(shortest_route_m(load_scenario(world))))
@@ -179,13 +187,13 @@ def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str 
     from actors.world_cli import draw_map
 
     colours = plt.cm.tab10(np.arange(len(results)) % 10)
-    if world == VALIDATION_WORLD:  # one layout per run: a grid of maps
+    if world in VALIDATION_WORLDS:  # one layout per run: a grid of maps
         cols = min(len(results), 4)
         rows = -(-len(results) // cols)
         fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 4.5 * rows), squeeze=False)
         for ax in axes.ravel()[len(results):]:
             ax.set_visible(False)
-        panels = [(ax, validation_route(r.seed), [r], [c])
+        panels = [(ax, validation_route(r.seed, world), [r], [c])
                   for ax, r, c in zip(axes.ravel(), results, colours)]
         fig.suptitle(title or f"{world}: {len(results)} validation routes")
     else:

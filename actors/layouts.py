@@ -135,15 +135,29 @@ def room_layout(rng: np.random.Generator, name: str = "rooms") -> Scenario:
     return parse_scenario(_room_data(rng, name), f"<{name}>", default_name=name)
 
 
-def room_route(rng: np.random.Generator, destinations: int = 6,
-               name: str = "rooms-route") -> Scenario:
+# Office routes: leg lengths as in eval1 (1.6-2.7 m) and eval2 (2.3-4.6 m), and detours
+# of at most this many times the straight line (the offices' legs: 1.10-1.34).
+OFFICE_LEG_M = (1.5, 4.5)
+OFFICE_DETOUR_MAX = 1.4
+
+
+def room_route(rng: np.random.Generator, destinations: int = 6, name: str = "rooms-route",
+               offices: bool = False) -> Scenario:
     """A random office-like layout with a route of ``destinations`` points to drive in
     order, like the evaluation offices: a validation world drawn from the training
     distribution (new layouts, never the evaluation offices). Each destination lies
     where the robot can drive, DESTINATION_CLEARANCE_M clear, at least 1.5 m from the
-    previous point; the time limit is 60 s per destination."""
+    previous point; the time limit is 60 s per destination.
+
+    ``offices=True`` draws routes built like eval1 and eval2 instead: always three
+    rooms (both partitions of :func:`_room_data`), 3-8 pieces of furniture, and every
+    leg OFFICE_LEG_M long with its straight line blocked by a wall or furniture
+    (:func:`actors.scenario.leg_blocked`), so that each destination needs a detour, but
+    one of at most OFFICE_DETOUR_MAX times the straight line (no trips round the house).
+    """
+    kind = "office" if offices else "office-like"
     for _ in range(100):
-        data = _room_data(rng, name)
+        data = _room_data(rng, name, offices=offices)
         layout = parse_scenario(data, f"<{name}>", default_name=name)
         reach = Reachable(layout, (layout.start.x, layout.start.y), PATH_CLEARANCE_M)
         cells = np.argwhere(reach.mask)
@@ -151,20 +165,55 @@ def room_route(rng: np.random.Generator, destinations: int = 6,
         pts = pts[layout.clearance(pts) >= DESTINATION_CLEARANCE_M]
         route, here = [], (layout.start.x, layout.start.y)
         for _ in range(destinations):
-            far = pts[np.hypot(pts[:, 0] - here[0], pts[:, 1] - here[1]) >= 1.5]
-            if not len(far):
+            d = np.hypot(pts[:, 0] - here[0], pts[:, 1] - here[1])
+            far = pts[_office_legs(layout, here, pts, d)] if offices else pts[d >= 1.5]
+            nxt = _next_destination(rng, layout, here, far, blocked_only=offices)
+            if nxt is None:
                 break
-            here = tuple(float(v) for v in far[rng.integers(len(far))])
-            route.append(list(here))
+            route.append(list(here := nxt))
         if len(route) == destinations:
             del data["goal_region"]
             data["route"] = {"destinations": route, "time_limit_s": 60.0 * destinations}
-            data["description"] = "random office-like validation route"
+            data["description"] = f"random {kind} validation route"
             return parse_scenario(data, f"<{name}>", default_name=name)
-    raise RuntimeError(f"no layout with a route of {destinations} destinations in 100 tries")
+    raise RuntimeError(f"no {kind} layout with a route of {destinations} destinations "
+                       f"in 100 tries")
 
 
-def _room_data(rng: np.random.Generator, name: str) -> dict[str, Any]:
+def _office_legs(layout: Scenario, here: tuple[float, float], pts: np.ndarray,
+                 dist: np.ndarray) -> np.ndarray:
+    """Bool (N,): which points (N, 2), at straight distances ``dist`` (N,) from
+    ``here``, make an office leg: OFFICE_LEG_M long and a detour of at most
+    OFFICE_DETOUR_MAX times the straight line."""
+    from actors.scenario import path_length_field
+
+    lengths, xs, ys = path_length_field(layout, here)
+    cols = np.abs(pts[:, :1] - xs[None]).argmin(1)
+    rows = np.abs(pts[:, 1:] - ys[None]).argmin(1)
+    return ((dist >= OFFICE_LEG_M[0]) & (dist <= OFFICE_LEG_M[1])
+            & (lengths[rows, cols] <= OFFICE_DETOUR_MAX * dist))
+
+
+def _next_destination(rng: np.random.Generator, layout: Scenario, here: tuple[float, float],
+                      candidates: np.ndarray, blocked_only: bool
+                      ) -> tuple[float, float] | None:
+    """A random candidate point; with ``blocked_only``, one whose straight line from
+    ``here`` is blocked (up to 200 candidates tried). None when there is none."""
+    from actors.robot import BODY_HALF_WIDTH_M
+    from actors.scenario import leg_blocked
+
+    if not len(candidates):
+        return None
+    if not blocked_only:  # one draw, as the rooms routes always took
+        return tuple(float(v) for v in candidates[rng.integers(len(candidates))])
+    for i in rng.permutation(len(candidates))[:200]:
+        p = (float(candidates[i, 0]), float(candidates[i, 1]))
+        if leg_blocked(layout, here, p, BODY_HALF_WIDTH_M):
+            return p
+    return None
+
+
+def _room_data(rng: np.random.Generator, name: str, offices: bool = False) -> dict[str, Any]:
     """Scenario data of a random office-like layout.
 
     Arena 5-9 m per side. With probability 0.8 a partition crosses it (vertical or
@@ -173,20 +222,25 @@ def _room_data(rng: np.random.Generator, name: str) -> dict[str, Any]:
     furniture (boxes 0.3-1.4 x 0.3-0.8 m, 0.4-1.2 m tall, axis-aligned or any yaw) and
     0-4 pillars / bins (radius 0.1-0.35 m), all kept DOOR_KEEP_CLEAR_M from doorways.
     The start is a random free point (ROOM_START_CLEARANCE_M clear) with a random yaw.
+    ``offices``: the arena is 6-10 x 5-8 m (eval1 is 7 x 6, eval2 10 x 8), both
+    partitions are always there (the larger side is split) and furniture is 3-8 pieces.
     """
-    sx, sy = (float(v) for v in rng.uniform(5.0, 9.0, 2))
+    sx, sy = (float(v) for v in (rng.uniform((6.0, 5.0), (10.0, 8.0)) if offices
+                                 else rng.uniform(5.0, 9.0, 2)))
     hx, hy = sx / 2, sy / 2
     walls: list[dict[str, Any]] = []
     doors: list[tuple[float, float]] = []
-    if rng.random() < 0.8:
+    if offices or rng.random() < 0.8:
         vertical = bool(rng.random() < 0.5)
         h_main, h_other = (hx, hy) if vertical else (hy, hx)
         at = float(rng.uniform(-h_main + 1.5, h_main - 1.5))
         w, d = _partition(rng, at, -h_other, h_other, vertical)
         walls += w
         doors += d
-        if rng.random() < 0.5:  # split one side: a partition across it, from `at` to its wall
+        if offices or rng.random() < 0.5:  # split one side: a partition from `at` to its wall
             side = 1.0 if rng.random() < 0.5 else -1.0
+            if offices:
+                side = 1.0 if at < 0 else -1.0
             lo, hi = sorted((at, side * h_main))
             if hi - lo >= 2.0:
                 at2 = float(rng.uniform(-h_other + 1.5, h_other - 1.5))
@@ -208,7 +262,7 @@ def _room_data(rng: np.random.Generator, name: str) -> dict[str, Any]:
                 and math.dist((x, y), start) - r >= ROOM_START_CLEARANCE_M)
 
     boxes, cylinders = [], []
-    for _ in range(int(rng.integers(2, 8))):
+    for _ in range(int(rng.integers(3, 9) if offices else rng.integers(2, 8))):
         w, d = float(rng.uniform(0.3, 1.4)), float(rng.uniform(0.3, 0.8))
         r = math.hypot(w, d) / 2
         cx, cy = float(rng.uniform(-hx + r, hx - r)), float(rng.uniform(-hy + r, hy - r))

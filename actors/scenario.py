@@ -167,6 +167,17 @@ def segment_clearance(scn: Scenario, a: tuple[float, float], b: tuple[float, flo
     return float(clearance(scn, (1 - t) * np.array(a) + t * np.array(b)).min())
 
 
+def leg_blocked(scn: Scenario, a: tuple[float, float], b: tuple[float, float],
+                half_width_m: float, side_m: float = 0.25) -> bool:
+    """Whether driving straight from a to b bumps into something (clearance below
+    ``half_width_m``, the robot's half width), even on the parallel lines up to
+    ``side_m`` to either side: the evaluation offices' legs all need a detour."""
+    ab = np.subtract(b, a)
+    normal = np.array([-ab[1], ab[0]]) / max(float(np.linalg.norm(ab)), 1e-12)
+    return all(segment_clearance(scn, tuple(np.add(a, o * normal)), tuple(np.add(b, o * normal)))
+               < half_width_m for o in np.linspace(-side_m, side_m, 11))
+
+
 def free_grid(scn: Scenario, min_clearance: float,
               res: float = GRID_RESOLUTION_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Occupancy of the arena: ``free[i, j]`` is True where the cell centre
@@ -206,17 +217,37 @@ def shortest_path_m(scn: Scenario, a: tuple[float, float], b: tuple[float, float
     the 8-connected grid makes paths up to 8 % longer than the free-space shortest
     path, and a policy's leg ends ``env.goal_tolerance_m`` short of b."""
     free, xs, ys = free_grid(scn, clearance_m, res=res)
-    start, goal = cell_of(xs, ys, a), cell_of(xs, ys, b)
+    goal = cell_of(xs, ys, b)
+    return _dijkstra(free, cell_of(xs, ys, a), res, goal).get(goal, math.inf)
+
+
+def path_length_field(scn: Scenario, a: tuple[float, float], clearance_m: float = 0.12,
+                      res: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`shortest_path_m` from a to every grid cell at once: ``(lengths, xs, ys)``,
+    ``lengths[i, j]`` the path length (m) to cell (``xs[j]``, ``ys[i]``), inf where
+    unreachable."""
+    free, xs, ys = free_grid(scn, clearance_m, res=res)
+    lengths = np.full(free.shape, math.inf)
+    for cell, d in _dijkstra(free, cell_of(xs, ys, a), res).items():
+        lengths[cell] = d
+    return lengths, xs, ys
+
+
+def _dijkstra(free: np.ndarray, start: tuple[int, int], res: float,
+              goal: tuple[int, int] | None = None) -> dict[tuple[int, int], float]:
+    """Path lengths (m) over the 8-connected free cells from ``start``: every reachable
+    cell's, or up to ``goal`` (which is then in the result if reachable)."""
     h, w = free.shape
     moves = [(dr, dc, math.hypot(dr, dc) * res)
              for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
-    best, queue = {start: 0.0}, [(0.0, start)]
+    best, queue, done = {start: 0.0}, [(0.0, start)], {}
     while queue:
         d, (r, c) = heapq.heappop(queue)
-        if (r, c) == goal:
-            return d
-        if d > best[(r, c)]:
+        if (r, c) in done:
             continue
+        done[(r, c)] = d
+        if (r, c) == goal:
+            break
         for dr, dc, step in moves:
             nr, nc = r + dr, c + dc
             if not (0 <= nr < h and 0 <= nc < w and free[nr, nc]):
@@ -224,7 +255,7 @@ def shortest_path_m(scn: Scenario, a: tuple[float, float], b: tuple[float, float
             if d + step < best.get((nr, nc), math.inf):
                 best[(nr, nc)] = d + step
                 heapq.heappush(queue, (d + step, (nr, nc)))
-    return math.inf
+    return done
 
 
 def shortest_route_m(scn: Scenario, clearance_m: float = 0.12) -> list[float]:

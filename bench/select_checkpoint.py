@@ -1,11 +1,15 @@
 """Pick a run's best checkpoint on validation routes, never on the evaluation offices.
 
     python bench/select_checkpoint.py CKPT_OR_DIR_OR_RUN_DIR... [--runs 6] [--jobs 1]
-        [--json FILE] [--export FILE.npz]
+        [--world rooms|offices] [--json FILE] [--export FILE.npz]
 
 Every checkpoint (``.pt`` files, or every ``ckpt-*.pt`` in the folders given) is driven
 with ``zenav eval --world rooms --runs N``: N routes of 6 destinations in new random
-office layouts (``actors.layouts.room_route``), the same N for every checkpoint. The
+office layouts (``actors.layouts.room_route``), the same N for every checkpoint.
+``--world offices`` drives routes built like the evaluation offices instead (three
+rooms, every leg blocked and a short detour), held out like ``rooms``: for camera
+policies with the depth network in the loop, whose ``rooms`` scores did not predict
+the offices. The
 score is the mean of finished destinations (ties: fewer collisions, then shorter time).
 SAC's deterministic policy moves a lot between checkpoints on unseen worlds, so picking
 on held-out validation routes is worth its few minutes. Prints a table and one JSON
@@ -39,12 +43,12 @@ def checkpoints(paths: list[Path]) -> list[Path]:
     return sorted(set(found), key=lambda p: p.name)
 
 
-def validate(ckpt: Path, runs: int, extra: list[str]) -> dict:
+def validate(ckpt: Path, runs: int, extra: list[str], world: str = "rooms") -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "val.json"
         proc = subprocess.run(
             [sys.executable, "-m", "deploy.cli", "eval", "--policy", str(ckpt), "--world",
-             "rooms", "--runs", str(runs), "--json", str(out), *extra],
+             world, "--runs", str(runs), "--json", str(out), *extra],
             check=False, capture_output=True, text=True)
         if proc.returncode != 0:
             raise SystemExit(f"select_checkpoint: zenav eval failed on {ckpt}:\n"
@@ -62,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("paths", nargs="+", type=Path, help="checkpoints or folders of them")
     ap.add_argument("--runs", type=int, default=6, help="validation routes per checkpoint")
     ap.add_argument("--jobs", type=int, default=1, help="checkpoints validated at once")
+    ap.add_argument("--world", choices=("rooms", "offices"), default="rooms",
+                    help="validation routes: rooms (training-like) or offices (like eval1/2)")
     ap.add_argument("--json", metavar="FILE", help="also write the result here")
     ap.add_argument("--export", metavar="FILE.npz", help="write the best as a policy file")
     ap.add_argument("--eval-arg", action="append", default=[],
@@ -71,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--runs and --jobs must be at least 1")
 
     def row(ckpt: Path) -> dict:
-        rep = validate(ckpt, args.runs, args.eval_arg)
+        rep = validate(ckpt, args.runs, args.eval_arg, args.world)
         s = score(rep)
         r = {"checkpoint": str(ckpt), "updates": rep["policy_version"],
              "finished_destinations_mean": rep["finished_destinations_mean"],

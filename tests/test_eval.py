@@ -92,10 +92,11 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
 
 
 @pytest.mark.skipif("laser-env2" not in shipped_policies(), reason="no shipped laser-env2")
-def test_eval_on_validation_routes(tmp_path):
-    """``--world rooms``: new random layouts per run, reported like the offices."""
-    report, png = eval_shipped(tmp_path, "rooms")
-    assert report["world"] == "rooms" and report["n_runs"] == 2
+@pytest.mark.parametrize("world", ["rooms", "offices"])
+def test_eval_on_validation_routes(tmp_path, world):
+    """``--world rooms|offices``: new random layouts per run, reported like the offices."""
+    report, png = eval_shipped(tmp_path, world)
+    assert report["world"] == world and report["n_runs"] == 2
     assert [r["seed"] for r in report["runs"]] == [0, 1]
     assert all(0.0 < r["travel_time_s"] <= 360.0 for r in report["runs"])
     assert png[:4] == b"\x89PNG"

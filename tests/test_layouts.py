@@ -92,3 +92,28 @@ def test_validation_routes_are_seeded_reachable_and_new():
         legs = np.linalg.norm(np.diff(np.vstack([[scn.start.x, scn.start.y], dests]), axis=0), axis=1)
         assert (legs >= 1.5 - 1e-9).all()
         # parse_scenario itself checks that every destination is reachable from the start
+
+
+def test_office_validation_routes_are_built_like_the_evaluation_offices():
+    """``--world offices``: three rooms, every leg 1.5-4.5 m, blocked straight ahead
+    (as tests/test_world_scenarios.py asks of eval1 and eval2) yet a short detour."""
+    from actors.evaluate import validation_route
+    from actors.layouts import OFFICE_DETOUR_MAX, OFFICE_LEG_M
+    from actors.robot import BODY_HALF_WIDTH_M
+    from actors.scenario import leg_blocked, shortest_path_m
+
+    assert validation_route(3, "offices") == validation_route(3, "offices")
+    assert validation_route(3, "offices") != validation_route(3, "rooms")
+    for seed in range(3):
+        scn = validation_route(seed, "offices")
+        assert scn.is_evaluation and len(scn.route.destinations) == 6
+        assert scn.n_walls >= 4  # both partitions, each cut in two or more by its doors
+        pts = [(scn.start.x, scn.start.y), *map(tuple, scn.route.destinations)]
+        for a, b in zip(pts[:-1], pts[1:]):
+            straight = float(np.hypot(b[0] - a[0], b[1] - a[1]))
+            assert OFFICE_LEG_M[0] - 1e-9 <= straight <= OFFICE_LEG_M[1] + 1e-9
+            assert leg_blocked(scn, a, b, BODY_HALF_WIDTH_M)
+            # the 0.1 m grid of the generator against the 0.05 m grid here: 5 % slack
+            assert shortest_path_m(scn, a, b) <= 1.05 * OFFICE_DETOUR_MAX * straight
+    with pytest.raises(ValueError, match="not a validation world"):
+        validation_route(0, "eval1")

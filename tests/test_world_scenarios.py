@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from actors.scenario import (BUILTIN_WORLDS, DESTINATION_CLEARANCE_M, ScenarioError, cell_of,
-                             free_grid, load_scenario, reachable, segment_clearance,
+                             free_grid, leg_blocked, load_scenario, reachable,
                              shortest_path_m, shortest_route_m)
 from actors.robot import BODY_HALF_WIDTH_M
 
@@ -62,12 +62,9 @@ def test_obstacles_stand_between_consecutive_destinations(name):
     scn = load_scenario(name)
     pts = [(scn.start.x, scn.start.y), *scn.route.destinations]
     for a, b in zip(pts[:-1], pts[1:]):
-        ab = np.subtract(b, a)
-        normal = np.array([-ab[1], ab[0]]) / np.linalg.norm(ab)
-        for offset in np.linspace(-0.25, 0.25, 11):
-            shifted_a, shifted_b = np.add(a, offset * normal), np.add(b, offset * normal)
-            assert segment_clearance(scn, tuple(shifted_a), tuple(shifted_b)) < \
-                BODY_HALF_WIDTH_M, (a, b, offset)
+        assert leg_blocked(scn, a, b, BODY_HALF_WIDTH_M, side_m=0.25), (a, b)
+    # and a clear leg is not called blocked
+    assert not leg_blocked(scn, pts[0], (pts[0][0] + 0.3, pts[0][1]), BODY_HALF_WIDTH_M, 0.0)
 
 
 @pytest.mark.parametrize("name", ["eval1", "eval2", "eval2-long"])

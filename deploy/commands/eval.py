@@ -22,7 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True,
                         help="policy file (.npz), shipped name (laser-env2, camera-env2, ...), "
                         "checkpoint (.pt) or run folder")
-    parser.add_argument("--world", default="eval1", help="eval1, eval2 or a scenario file")
+    parser.add_argument("--world", default="eval1",
+                        help="eval1, eval2, a scenario file, or validation routes in new "
+                        "random layouts: rooms (training-like) or offices (built like eval1/2)")
     parser.add_argument("--runs", type=int, default=5, help="runs (seeds seed..seed+runs-1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first run")
     parser.add_argument("--obs", choices=("laser", "camera"),
