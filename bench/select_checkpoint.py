@@ -1,7 +1,7 @@
 """Pick a run's best checkpoint on validation routes, never on the evaluation offices.
 
     python bench/select_checkpoint.py CKPT_OR_DIR_OR_RUN_DIR... [--runs 6] [--jobs 1]
-        [--world rooms|offices] [--json FILE] [--export FILE.npz]
+        [--world rooms|offices] [--top K --more-runs M] [--json FILE] [--export FILE.npz]
 
 Every checkpoint (``.pt`` files, or every ``ckpt-*.pt`` in the folders given) is driven
 with ``zenav eval --world rooms --runs N``: N routes of 6 destinations in new random
@@ -9,7 +9,9 @@ office layouts (``actors.layouts.room_route``), the same N for every checkpoint.
 ``--world offices`` drives routes built like the evaluation offices instead (three
 rooms, every leg blocked and a short detour), held out like ``rooms``: for camera
 policies with the depth network in the loop, whose ``rooms`` scores did not predict
-the offices. The
+the offices. ``--top K --more-runs M`` is a second stage: the K best are driven on M
+more routes (seeds N..N+M-1) and ranked on all N + M, so a lucky few routes do not
+decide. The
 score is the mean of finished destinations (ties: fewer collisions, then shorter time).
 SAC's deterministic policy moves a lot between checkpoints on unseen worlds, so picking
 on held-out validation routes is worth its few minutes. Prints a table and one JSON
@@ -43,12 +45,13 @@ def checkpoints(paths: list[Path]) -> list[Path]:
     return sorted(set(found), key=lambda p: p.name)
 
 
-def validate(ckpt: Path, runs: int, extra: list[str], world: str = "rooms") -> dict:
+def validate(ckpt: Path, runs: int, extra: list[str], world: str = "rooms",
+             seed: int = 0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "val.json"
         proc = subprocess.run(
             [sys.executable, "-m", "deploy.cli", "eval", "--policy", str(ckpt), "--world",
-             world, "--runs", str(runs), "--json", str(out), *extra],
+             world, "--runs", str(runs), "--seed", str(seed), "--json", str(out), *extra],
             check=False, capture_output=True, text=True)
         if proc.returncode != 0:
             raise SystemExit(f"select_checkpoint: zenav eval failed on {ckpt}:\n"
@@ -61,6 +64,15 @@ def score(report: dict) -> tuple[float, int, float]:
     return (report["finished_destinations_mean"], -collisions, -report["travel_time_s_mean"])
 
 
+def merged(first: dict, more: dict) -> dict:
+    """One report of both validations of a checkpoint (their runs one after the other)."""
+    runs = first["runs"] + more["runs"]
+    return {**first, "runs": runs, "n_runs": len(runs),
+            "all_finished_runs": first["all_finished_runs"] + more["all_finished_runs"],
+            **{k: (first[k] * first["n_runs"] + more[k] * more["n_runs"]) / len(runs)
+               for k in ("finished_destinations_mean", "travel_time_s_mean")}}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("paths", nargs="+", type=Path, help="checkpoints or folders of them")
@@ -68,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="checkpoints validated at once")
     ap.add_argument("--world", choices=("rooms", "offices"), default="rooms",
                     help="validation routes: rooms (training-like) or offices (like eval1/2)")
+    ap.add_argument("--top", type=int, default=0,
+                    help="second stage: validate the K best on --more-runs more routes")
+    ap.add_argument("--more-runs", type=int, default=0, help="routes of the second stage")
     ap.add_argument("--json", metavar="FILE", help="also write the result here")
     ap.add_argument("--export", metavar="FILE.npz", help="write the best as a policy file")
     ap.add_argument("--eval-arg", action="append", default=[],
@@ -75,24 +90,41 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.runs < 1 or args.jobs < 1:
         ap.error("--runs and --jobs must be at least 1")
+    if args.top < 0 or args.more_runs < 0 or bool(args.top) != bool(args.more_runs):
+        ap.error("--top K and --more-runs M go together, both at least 1")
 
-    def row(ckpt: Path) -> dict:
-        rep = validate(ckpt, args.runs, args.eval_arg, args.world)
-        s = score(rep)
-        r = {"checkpoint": str(ckpt), "updates": rep["policy_version"],
-             "finished_destinations_mean": rep["finished_destinations_mean"],
-             "all_finished_runs": rep["all_finished_runs"], "collisions": -s[1],
-             "travel_time_s_mean": rep["travel_time_s_mean"], "score": s}
+    def row(ckpt: Path, report: dict) -> dict:
+        s = score(report)
+        r = {"checkpoint": str(ckpt), "updates": report["policy_version"],
+             "routes": report["n_runs"],
+             "finished_destinations_mean": report["finished_destinations_mean"],
+             "all_finished_runs": report["all_finished_runs"], "collisions": -s[1],
+             "travel_time_s_mean": report["travel_time_s_mean"], "score": s}
         print(f"{ckpt.name}: {r['finished_destinations_mean']:.2f} destinations, "
-              f"{r['all_finished_runs']}/{args.runs} all done, {r['collisions']} collisions",
+              f"{r['all_finished_runs']}/{r['routes']} all done, {r['collisions']} collisions",
               file=sys.stderr, flush=True)
         return r
 
-    with ThreadPoolExecutor(args.jobs) as pool:  # threads: each waits on a child process
-        rows = list(pool.map(row, checkpoints(args.paths)))
+    def stage(ckpts: list[Path], runs: int, seed: int) -> list[dict]:
+        with ThreadPoolExecutor(args.jobs) as pool:  # threads: each waits on a child process
+            return list(pool.map(lambda c: validate(c, runs, args.eval_arg, args.world, seed),
+                                 ckpts))
+
+    ckpts = checkpoints(args.paths)
+    reports = dict(zip(ckpts, stage(ckpts, args.runs, 0)))
+    rows = [row(c, r) for c, r in reports.items()]
+    result = {"runs_per_checkpoint": args.runs, "checkpoints": rows}
+    if args.top:
+        top = [Path(r["checkpoint"]) for r in sorted(rows, key=lambda r: r["score"],
+                                                     reverse=True)[:args.top]]
+        print(f"second stage: the {len(top)} best on {args.more_runs} more routes",
+              file=sys.stderr, flush=True)
+        more = stage(top, args.more_runs, args.runs)
+        rows = [row(c, merged(reports[c], m)) for c, m in zip(top, more)]
+        result["second_stage"] = rows
     best = max(rows, key=lambda r: r["score"])
-    result = {"runs_per_checkpoint": args.runs, "checkpoints": rows, "best": best["checkpoint"],
-              "best_finished_destinations_mean": best["finished_destinations_mean"]}
+    result.update(best=best["checkpoint"],
+                  best_finished_destinations_mean=best["finished_destinations_mean"])
     if args.export:
         from learner.checkpoint import policy_from_checkpoint
         policy, _ = policy_from_checkpoint(best["checkpoint"])

@@ -159,6 +159,22 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     assert ExportedPolicy.load(exported).version == best["updates"]
     for r in rows:
         assert 0 <= r["finished_destinations_mean"] <= 6 and r["travel_time_s_mean"] >= 0
+    # two stages on office routes: the best of the first is driven on 2 more routes and
+    # ranked on all 3
+    proc = subprocess.run(
+        [*script, str(tmp_path), "--world", "offices", "--runs", "1", "--top", "1",
+         "--more-runs", "2", "--json", str(out)], cwd=root, capture_output=True, text=True,
+        timeout=300, check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    first = max(result["checkpoints"], key=lambda r: r["score"])
+    [second] = result["second_stage"]
+    assert second["checkpoint"] == first["checkpoint"] == result["best"]
+    assert second["routes"] == 3 and first["routes"] == 1
+    assert 0 <= second["all_finished_runs"] <= 3
+    proc = subprocess.run([*script, str(tmp_path), "--top", "1"], cwd=root,
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode != 0 and "go together" in proc.stderr
     (tmp_path / "checkpoints" / "ckpt-0000000200.pt").write_bytes(b"torn")
     proc = subprocess.run([*script, str(tmp_path), "--runs", "1"], cwd=root,
                           capture_output=True, text=True, timeout=300, check=False)
