@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from actors.robot import BODY_HALF_WIDTH_M
 from actors.scenario import (
     DESTINATION_CLEARANCE_M,
     PATH_CLEARANCE_M,
@@ -29,7 +30,9 @@ from actors.scenario import (
     Scenario,
     cell_of,
     free_grid,
+    leg_blocked,
     parse_scenario,
+    path_length_field,
     reachable,
 )
 from actors.textures import TEXTURE_NAMES
@@ -185,8 +188,6 @@ def _office_legs(layout: Scenario, here: tuple[float, float], pts: np.ndarray,
     """Bool (N,): which points (N, 2), at straight distances ``dist`` (N,) from
     ``here``, make an office leg: OFFICE_LEG_M long and a detour of at most
     OFFICE_DETOUR_MAX times the straight line."""
-    from actors.scenario import path_length_field
-
     lengths, xs, ys = path_length_field(layout, here)
     cols = np.abs(pts[:, :1] - xs[None]).argmin(1)
     rows = np.abs(pts[:, 1:] - ys[None]).argmin(1)
@@ -199,9 +200,6 @@ def _next_destination(rng: np.random.Generator, layout: Scenario, here: tuple[fl
                       ) -> tuple[float, float] | None:
     """A random candidate point; with ``blocked_only``, one whose straight line from
     ``here`` is blocked (up to 200 candidates tried). None when there is none."""
-    from actors.robot import BODY_HALF_WIDTH_M
-    from actors.scenario import leg_blocked
-
     if not len(candidates):
         return None
     if not blocked_only:  # one draw, as the rooms routes always took
@@ -239,7 +237,7 @@ def _room_data(rng: np.random.Generator, name: str, offices: bool = False) -> di
         doors += d
         if offices or rng.random() < 0.5:  # split one side: a partition from `at` to its wall
             side = 1.0 if rng.random() < 0.5 else -1.0
-            if offices:
+            if offices:  # the larger side (the draw above still made: same rooms streams)
                 side = 1.0 if at < 0 else -1.0
             lo, hi = sorted((at, side * h_main))
             if hi - lo >= 2.0:
