@@ -102,25 +102,31 @@ def main(argv: list[str] | None = None) -> int:
              "travel_time_s_mean": report["travel_time_s_mean"], "score": s}
         print(f"{ckpt.name}: {r['finished_destinations_mean']:.2f} destinations, "
               f"{r['all_finished_runs']}/{r['routes']} all done, {r['collisions']} collisions",
-              file=sys.stderr, flush=True)
+              file=sys.stderr, flush=True)  # as each finishes: validation takes minutes
         return r
 
-    def stage(ckpts: list[Path], runs: int, seed: int) -> list[dict]:
-        with ThreadPoolExecutor(args.jobs) as pool:  # threads: each waits on a child process
-            return list(pool.map(lambda c: validate(c, runs, args.eval_arg, args.world, seed),
-                                 ckpts))
+    def stage(ckpts: list[Path], runs: int, seed: int,
+              before: dict[Path, dict] | None = None) -> dict[Path, dict]:
+        """Validation reports of ``ckpts`` on ``runs`` routes from ``seed`` (merged with
+        their ``before`` reports), and their rows."""
+        def one(c: Path) -> tuple[dict, dict]:
+            rep = validate(c, runs, args.eval_arg, args.world, seed)
+            rep = merged(before[c], rep) if before else rep
+            return rep, row(c, rep)
 
-    ckpts = checkpoints(args.paths)
-    reports = dict(zip(ckpts, stage(ckpts, args.runs, 0)))
-    rows = [row(c, r) for c, r in reports.items()]
+        with ThreadPoolExecutor(args.jobs) as pool:  # threads: each waits on a child process
+            return dict(zip(ckpts, pool.map(one, ckpts)))
+
+    first = stage(checkpoints(args.paths), args.runs, 0)
+    rows = [r for _, r in first.values()]
     result = {"runs_per_checkpoint": args.runs, "checkpoints": rows}
     if args.top:
         top = [Path(r["checkpoint"]) for r in sorted(rows, key=lambda r: r["score"],
                                                      reverse=True)[:args.top]]
         print(f"second stage: the {len(top)} best on {args.more_runs} more routes",
               file=sys.stderr, flush=True)
-        more = stage(top, args.more_runs, args.runs)
-        rows = [row(c, merged(reports[c], m)) for c, m in zip(top, more)]
+        second = stage(top, args.more_runs, args.runs, {c: first[c][0] for c in top})
+        rows = [r for _, r in second.values()]
         result["second_stage"] = rows
     best = max(rows, key=lambda r: r["score"])
     result.update(best=best["checkpoint"],
