@@ -320,7 +320,7 @@ class NavEnv(gym.Env):
             self.scenario, self.world = self._base
             self._reachable = None
             return
-        scn = room_layout(self.np_random)
+        scn = room_layout(self.np_random, narrow_gaps=self.cfg.narrow_gaps)
         if self._layout_world is not None:
             self._layout_world.close()
         self._layout_world = NavWorld(scn, self.cfg)

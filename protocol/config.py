@@ -105,6 +105,9 @@ class EnvSection:
                                "office-like layout (rooms, doors, furniture; "
                                "actors.layouts.room_layout) instead of env.world; 0 = never",
                                min=0.0, max=1.0)
+    narrow_gaps: float = _f(0.0, "share of those random layouts that also get 1-2 desks "
+                            "0.45-0.7 m from an outer wall (narrow passages, as in eval2); "
+                            "0 = never", min=0.0, max=1.0)
 
 
 @dataclass
