@@ -510,8 +510,12 @@ def transitions_wire_mutations(draw) -> dict:
               and a["shape"] and all(type(d) is int for d in a["shape"])):
             shape = list(a["shape"])
             i = draw(st.integers(0, len(shape) - 1))
-            shape[i] = draw(st.sampled_from([True, False, float(shape[i]), -shape[i], 0,
-                                             shape[i] + 1, 2**64 - 1, "4", None]))
+            # only what msgpack can carry: a second edit of the same dimension must not
+            # step past 2**64 - 1 (or below -2**63), which no sender could put on the wire
+            shape[i] = draw(st.sampled_from([v for v in (True, False, float(shape[i]),
+                                                         -shape[i], 0, shape[i] + 1,
+                                                         2**64 - 1, "4", None)
+                                             if type(v) is not int or -2**63 <= v < 2**64]))
             a["shape"] = draw(st.sampled_from([shape, shape[:1], [*shape, 1]]))
         elif kind == "dtype" and a is not None:
             a["dtype"] = draw(st.sampled_from([*sorted(codec.DTYPES), ">f4", "f4", 4]))
