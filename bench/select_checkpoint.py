@@ -74,11 +74,13 @@ def merged(first: dict, more: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from actors.evaluate import VALIDATION_WORLDS
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("paths", nargs="+", type=Path, help="checkpoints or folders of them")
     ap.add_argument("--runs", type=int, default=6, help="validation routes per checkpoint")
     ap.add_argument("--jobs", type=int, default=1, help="checkpoints validated at once")
-    ap.add_argument("--world", choices=("rooms", "offices"), default="rooms",
+    ap.add_argument("--world", choices=VALIDATION_WORLDS, default="rooms",
                     help="validation routes: rooms (training-like) or offices (like eval1/2)")
     ap.add_argument("--top", type=int, default=0,
                     help="second stage: validate the K best on --more-runs more routes")
@@ -121,8 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [r for _, r in first.values()]
     result = {"runs_per_checkpoint": args.runs, "checkpoints": rows}
     if args.top:
-        top = [Path(r["checkpoint"]) for r in sorted(rows, key=lambda r: r["score"],
-                                                     reverse=True)[:args.top]]
+        top = sorted(first, key=lambda c: first[c][1]["score"], reverse=True)[:args.top]
         print(f"second stage: the {len(top)} best on {args.more_runs} more routes",
               file=sys.stderr, flush=True)
         second = stage(top, args.more_runs, args.runs, {c: first[c][0] for c in top})
