@@ -141,7 +141,7 @@ class NavEnv(gym.Env):
             self._memory = ScanMemory(
                 beam_angles(n, cfg.camera_width, cfg.camera_hfov_deg), cfg.camera_hfov_deg,
                 laser_angles(n, cfg.fov_deg), cfg.range_min_m, cfg.range_max_m,
-                cfg.camera_memory_s, cfg.control_dt_s)
+                cfg.camera_memory_s, cfg.control_dt_s, clear_min_m=cfg.camera_clear_min_m)
         self._obs = np.zeros(n + 4, dtype=np.float32)
         self._last_rgb: np.ndarray | None = None
         self._goal = (0.0, 0.0)

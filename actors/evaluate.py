@@ -216,7 +216,7 @@ def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str 
 
 SENSOR_KEYS = ("obs", "n_beams", "fov_deg", "laser_rays_per_beam", "range_min_m",
                "range_max_m", "camera_width", "camera_height", "camera_hfov_deg",
-               "camera_columns_per_beam", "camera_memory_s")
+               "camera_columns_per_beam", "camera_memory_s", "camera_clear_min_m")
 """``[env]`` keys that shape what a policy sees: an evaluation uses its training run's
 (a policy trained on 5 rays per beam, or another camera, sees other numbers on the
 defaults), unless the user sets them."""

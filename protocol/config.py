@@ -94,6 +94,12 @@ class EnvSection:
                                 "fov_deg, each beam the nearest point in its sector "
                                 "(actors/scan_memory.py); 0 = the camera's own beams (paper)",
                                 min=0.0, max=60.0)
+    camera_clear_min_m: float = _f(0.0, "scan memory: a remembered point nearer the "
+                                   "camera than this stays when it comes back into view "
+                                   "(a monocular network misreads what is this close) and "
+                                   "is forgotten only by age, like a costmap's "
+                                   "raytrace_min_range; 0 = every point in view is replaced",
+                                   min=0.0, max=5.0)
     depth_backend: str = _f("oracle", "camera-mode range source: the depth service over "
                             "Zenoh, the ground-truth 'oracle' depth row, or 'raycast': the "
                             "oracle's ranges cast as rays along the camera beams, no image "

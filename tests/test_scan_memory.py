@@ -14,9 +14,9 @@ from actors.sensors import laser_angles
 from protocol.camera import beam_angles
 
 
-def memory(memory_s: float = 2.0) -> ScanMemory:
+def memory(memory_s: float = 2.0, clear_min_m: float = 0.0) -> ScanMemory:
     return ScanMemory(beam_angles(10, 128, 80.0), 80.0, laser_angles(10, 180.0), 0.12, 3.5,
-                      memory_s, 0.1)
+                      memory_s, 0.1, clear_min_m=clear_min_m)
 
 
 def test_a_wall_seen_ahead_is_still_there_after_turning_away():
@@ -44,6 +44,29 @@ def test_what_the_camera_sees_gone_is_forgotten_at_once():
     mem.update(np.full(10, 1.0), (0.0, 0.0, 0.0))
     mem.reset()
     assert len(mem) == 0
+
+
+def test_a_near_point_survives_a_far_misreading_until_it_is_old():
+    """With clear_min_m, a desk side 0.3 m away stays through frames that read it as far
+    (the network's flicker at close range); a far point is still replaced at once."""
+    mem = memory(memory_s=1.0, clear_min_m=0.5)
+    near = np.full(10, 3.5)
+    near[2] = 0.3  # a desk side 0.3 m away, right of the axis
+    seen = mem.update(near, (0.0, 0.0, 0.0))
+    flicker = mem.update(np.full(10, 3.5), (0.0, 0.0, 0.0))  # this frame misreads it
+    assert seen.min() < 0.45 and flicker.min() == pytest.approx(seen.min(), abs=1e-6)
+    far = np.full(10, 3.5)
+    far[2] = 1.0
+    mem.update(far, (0.0, 0.0, 0.0))
+    gone = mem.update(np.full(10, 3.5), (0.0, 0.0, 0.0))
+    assert 0.25 < gone.min() < 0.45  # the 1 m point is gone, the near one is still there
+    for _ in range(10):  # forgotten by age (1 s)
+        gone = mem.update(np.full(10, 3.5), (0.0, 0.0, 0.0))
+    assert gone.min() == 3.5 and len(mem) == 0
+    # without clear_min_m (the default) the misreading erases it, as before
+    plain = memory(memory_s=1.0)
+    plain.update(near, (0.0, 0.0, 0.0))
+    assert plain.update(np.full(10, 3.5), (0.0, 0.0, 0.0)).min() == 3.5
 
 
 def test_camera_memory_env_matches_the_laser_after_a_look_around():
