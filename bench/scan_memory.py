@@ -13,11 +13,13 @@ robot at that pose would have (noise-free), sector by sector:
 
 - ``missed_near_share``: of the sectors with an obstacle nearer than 0.5 m, the share
   whose scan reads it more than 0.2 m farther (what clips a desk corner);
+  ``..._in_view``: the same over the sectors inside the camera's view, the ones the rule
+  is about (the others miss what the camera never saw or saw too long ago);
 - ``phantom_near_share``: of the sectors whose scan reads nearer than 0.5 m, the share
   whose truth is more than 0.3 m farther (what makes a policy slow or detour).
 
-Ends with one JSON object; ``ratio_missed_near`` is the plain memory's missed share over
-the ``--clear-min`` one's (higher = fewer misses with the rule; null when a share is
+Ends with one JSON object; ``ratio_missed_near`` (and ``..._in_view``) is the plain
+memory's missed share over the ``--clear-min`` one's (higher = fewer misses with the rule; null when a share is
 zero or there was nothing near).
 """
 
@@ -76,8 +78,13 @@ def _share(hits: np.ndarray, among: np.ndarray) -> float | None:
     return float(hits[among].mean()) if among.any() else None
 
 
-def _shares(scans: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
-    return {"missed_near_share": _share(scans - truth > MISSED_BY_M, truth < NEAR_M),
+def _shares(scans: np.ndarray, truth: np.ndarray, in_view: np.ndarray
+            ) -> dict[str, float | None]:
+    """The shares over all sectors, and over those inside the camera's view (``in_view``:
+    (n,) bool), where the memory is replaced by each reading."""
+    missed, near = scans - truth > MISSED_BY_M, truth < NEAR_M
+    return {"missed_near_share": _share(missed, near),
+            "missed_near_share_in_view": _share(missed, near & in_view),
             "phantom_near_share": _share(truth - scans > PHANTOM_BY_M, scans < NEAR_M)}
 
 
@@ -142,18 +149,22 @@ def main(argv: list[str] | None = None) -> int:
             env.close()
 
     true = np.stack(truth)
+    half_view = np.radians(cfg.env.camera_hfov_deg) / 2.0
+    in_view = np.abs(next(iter(memories.values())).laser_angles) < half_view
     result: dict = {"policy": str(args.policy), "routes": args.routes, "steps": steps,
                     "near_sectors": int((true < NEAR_M).sum()), "near_m": NEAR_M, "missed_by_m": MISSED_BY_M,
                     "phantom_by_m": PHANTOM_BY_M}
     for k in variants:
-        for name, value in _shares(np.stack(scans[k]), true).items():
+        for name, value in _shares(np.stack(scans[k]), true, in_view).items():
             result[f"{name}_{k}"] = value
-    plain, rule = (f"missed_near_share_{k}" for k in variants)
     result["memory_updates_per_s"] = len(variants) * steps / max(update_s, 1e-9)
-    result["ratio_missed_near"] = (result[plain] / result[rule]
-                                   if result[plain] is not None and result[rule] else None)
+    for suffix in ("", "_in_view"):
+        plain, rule = (result[f"missed_near_share{suffix}_{k}"] for k in variants)
+        result[f"ratio_missed_near{suffix}"] = (plain / rule if plain is not None and rule
+                                                else None)
     for k in variants:
-        print(f"{k:>14}: missed near {result[f'missed_near_share_{k}']}, phantom near "
+        print(f"{k:>14}: missed near {result[f'missed_near_share_{k}']} (in view "
+              f"{result[f'missed_near_share_in_view_{k}']}), phantom near "
               f"{result[f'phantom_near_share_{k}']}")
     text = json.dumps(result)
     if args.json:
