@@ -2,11 +2,12 @@
 ``env.camera_clear_min_m``, against the true laser, through the depth network.
 
     python bench/scan_memory.py [--policy camera-env2-sector] [--routes 2]
-        [--clear-min 0.5] [--max-steps N] [--json FILE]
+        [--world offices|eval1|eval2|FILE] [--clear-min 0.5] [--max-steps N] [--json FILE]
 
 A camera policy drives ``--routes`` held-out office validation routes
-(``zenav eval --world offices``; never eval1 / eval2) with the shipped depth network in
-this process. Every frame's network ranges and the robot's pose also feed two more
+(``zenav eval --world offices``; the default) or runs of an evaluation world (seeds
+0..N-1, as ``zenav eval``: to look into a lost run, not to choose) with the shipped
+depth network in this process. Every frame's network ranges and the robot's pose also feed two more
 scan memories, one that replaces every point in view (``clear_min_m = 0``) and one with
 ``--clear-min``, so both are scored on the same path. Each is compared with the laser a
 robot at that pose would have (noise-free), sector by sector:
@@ -97,7 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="camera-env2-sector",
                         help="a camera policy: shipped name, .npz or checkpoint")
-    parser.add_argument("--routes", type=int, default=2, help="office validation routes")
+    parser.add_argument("--routes", type=int, default=2,
+                        help="office validation routes, or runs of --world")
+    parser.add_argument("--world", default="offices",
+                        help="offices (validation routes) or an evaluation world")
     parser.add_argument("--clear-min", type=float, default=0.5,
                         help="env.camera_clear_min_m of the memory compared (m)")
     parser.add_argument("--max-steps", type=int, default=0,
@@ -121,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     update_s, steps, outcomes = 0.0, 0, []
     lo, hi = cfg.env.range_min_m, cfg.env.range_max_m
     for seed in range(args.routes):
-        env = NavEnv(world=validation_route(seed, "offices"), obs="camera", config=cfg,
-                     depth_backend=depth)
+        world = validation_route(seed, "offices") if args.world == "offices" else args.world
+        env = NavEnv(world=world, obs="camera", config=cfg, depth_backend=depth)
         try:
             obs, _ = env.reset(seed=seed)
             memories = {k: _memory(cfg, c) for k, c in variants.items()}
@@ -151,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     true = np.stack(truth)
     half_view = np.radians(cfg.env.camera_hfov_deg) / 2.0
     in_view = np.abs(next(iter(memories.values())).laser_angles) < half_view
-    result: dict = {"policy": str(args.policy), "routes": args.routes, "steps": steps,
+    result: dict = {"policy": str(args.policy), "world": args.world, "routes": args.routes,
+                    "steps": steps,
                     "near_sectors": int((true < NEAR_M).sum()), "near_m": NEAR_M, "missed_by_m": MISSED_BY_M,
                     "phantom_by_m": PHANTOM_BY_M}
     for k in variants:

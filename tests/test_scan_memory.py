@@ -90,3 +90,30 @@ def test_camera_memory_env_matches_the_laser_after_a_look_around():
     finally:
         cam.close()
         laser.close()
+
+
+def test_scan_memory_bench_scores_both_memories_on_one_path(tmp_path):
+    """``bench/scan_memory.py`` drives the shipped camera policy through the depth network
+    and scores the plain memory and the clear_min one against the true laser."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "scan.json"
+    proc = subprocess.run(
+        [sys.executable, "bench/scan_memory.py", "--routes", "1", "--world", "eval1",
+         "--max-steps", "150", "--json", str(out)],
+        cwd=root, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result == json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["steps"] == 150 and result["memory_updates_per_s"] > 0
+    assert result["near_sectors"] > 0  # the first desk, 1 m from the start, is passed close
+    for key in ("clear_min_0", "clear_min_0.5"):
+        share = result[f"missed_near_share_{key}"]
+        assert share is not None and 0.0 <= share <= 1.0
+    bad = subprocess.run([sys.executable, "bench/scan_memory.py", "--policy", "laser-env2"],
+                         cwd=root, capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "not a camera policy" in bad.stderr
