@@ -55,7 +55,7 @@ from gymnasium import spaces
 from actors.layouts import Reachable, room_layout
 from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.scan_memory import ScanMemory
-from actors.sensors import DepthBackend, OracleDepth, laser_angles
+from actors.sensors import DepthBackend, OracleDepth
 from actors.sim import NavWorld
 from protocol.camera import beam_angles
 from protocol.config import ConfigError, RunConfig, apply_table
@@ -138,10 +138,7 @@ class NavEnv(gym.Env):
         self._camera = cfg.obs == "camera"
         self._memory: ScanMemory | None = None  # camera + odometry -> a laser-like scan
         if self._camera and cfg.camera_memory_s > 0.0:
-            self._memory = ScanMemory(
-                beam_angles(n, cfg.camera_width, cfg.camera_hfov_deg), cfg.camera_hfov_deg,
-                laser_angles(n, cfg.fov_deg), cfg.range_min_m, cfg.range_max_m,
-                cfg.camera_memory_s, cfg.control_dt_s, clear_min_m=cfg.camera_clear_min_m)
+            self._memory = ScanMemory.from_config(cfg)
         self._obs = np.zeros(n + 4, dtype=np.float32)
         self._last_rgb: np.ndarray | None = None
         self._goal = (0.0, 0.0)

@@ -19,6 +19,9 @@ import math
 import numpy as np
 
 from actors.robot import CAMERA_MOUNT_M, LASER_MOUNT_M, mount_position
+from actors.sensors import laser_angles
+from protocol.camera import beam_angles
+from protocol.config import EnvSection
 
 
 def _bearings(points: np.ndarray, origin: tuple[float, ...], yaw: float
@@ -60,6 +63,14 @@ class ScanMemory:
         self.max_age = max(1, round(memory_s / dt_s))
         self.clear_min_m = float(clear_min_m)
         self.reset()
+
+    @classmethod
+    def from_config(cls, cfg: EnvSection) -> ScanMemory:
+        """The memory ``[env]`` describes: its camera beams in, its laser's sectors out."""
+        return cls(beam_angles(cfg.n_beams, cfg.camera_width, cfg.camera_hfov_deg),
+                   cfg.camera_hfov_deg, laser_angles(cfg.n_beams, cfg.fov_deg),
+                   cfg.range_min_m, cfg.range_max_m, cfg.camera_memory_s, cfg.control_dt_s,
+                   clear_min_m=cfg.camera_clear_min_m)
 
     def reset(self) -> None:
         """Forget everything (a new episode, or the robot was moved)."""

@@ -64,15 +64,11 @@ class _RecordingDepth:
 
 
 def _memory(cfg, clear_min_m: float):
-    from actors.scan_memory import ScanMemory
-    from actors.sensors import laser_angles
-    from protocol.camera import beam_angles
+    from dataclasses import replace
 
-    e = cfg.env
-    return ScanMemory(beam_angles(e.n_beams, e.camera_width, e.camera_hfov_deg),
-                      e.camera_hfov_deg, laser_angles(e.n_beams, e.fov_deg), e.range_min_m,
-                      e.range_max_m, e.camera_memory_s, e.control_dt_s,
-                      clear_min_m=clear_min_m)
+    from actors.scan_memory import ScanMemory
+
+    return ScanMemory.from_config(replace(cfg.env, camera_clear_min_m=clear_min_m))
 
 
 def _share(hits: np.ndarray, among: np.ndarray) -> float | None:

@@ -63,6 +63,11 @@ def test_a_near_point_survives_a_far_misreading_until_it_is_old():
     for _ in range(10):  # forgotten by age (1 s)
         gone = mem.update(np.full(10, 3.5), (0.0, 0.0, 0.0))
     assert gone.min() == 3.5 and len(mem) == 0
+    # the env builds the same memory from its [env] table
+    from protocol.config import EnvSection
+    built = ScanMemory.from_config(EnvSection(camera_memory_s=1.0, camera_clear_min_m=0.5))
+    assert built.clear_min_m == 0.5 and built.max_age == mem.max_age
+    assert built.update(near, (0.0, 0.0, 0.0)) == pytest.approx(seen)
     # without clear_min_m (the default) the misreading erases it, as before
     plain = memory(memory_s=1.0)
     plain.update(near, (0.0, 0.0, 0.0))
