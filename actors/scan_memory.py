@@ -7,7 +7,8 @@ need it too), forgets those older than ``memory_s`` and those in the camera's cu
 view (seen again, or seen gone; with ``clear_min_m``, only those at least that far
 from the camera: nearer, the depth network's reading is not trusted to clear them), and
 reports per laser sector the nearest point: the scan a laser at ``LASER_MOUNT_M`` would
-give, as far as the camera has seen. This is a local obstacle memory in the spirit of a costmap fed by a depth camera.
+give, as far as the camera has seen. This is a local obstacle memory in the spirit of a
+costmap fed by a depth camera.
 
 Angles: beams and sectors right to left, as everywhere (``actors.sensors``).
 """

@@ -51,12 +51,8 @@ class _RecordingDepth:
         from depth_service.monodepth2_io import load_configured_model
         from depth_service.pseudo_laser import PseudoLaser
 
-        e = cfg.env
-        self.laser = PseudoLaser(load_configured_model(cfg.depth), e.camera_hfov_deg,
-                                 e.n_beams, e.range_min_m, e.range_max_m,
-                                 band=cfg.depth.row_band,
-                                 columns_per_beam=e.camera_columns_per_beam)
-        self.last = np.zeros(e.n_beams, np.float32)
+        self.laser = PseudoLaser.from_config(load_configured_model(cfg.depth), cfg)
+        self.last = np.zeros(cfg.env.n_beams, np.float32)
 
     def ranges(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
         self.last = self.laser(rgb)

@@ -23,6 +23,7 @@ import torch
 
 from depth_service.model import DepthNet, resize_disparity, rgb_to_input
 from protocol.camera import depth_to_ranges, middle_rows
+from protocol.config import RunConfig
 
 
 class PseudoLaser:
@@ -53,6 +54,14 @@ class PseudoLaser:
         self.hfov_deg, self.n_beams, self.band = float(hfov_deg), int(n_beams), int(band)
         self.range_min, self.range_max = float(range_min), float(range_max)
         self.columns_per_beam = int(columns_per_beam)
+
+    @classmethod
+    def from_config(cls, model: DepthNet, cfg: RunConfig) -> PseudoLaser:
+        """The pseudo-laser a run's config describes: its camera (``[env]``) and its
+        depth row band and device (``[depth]``)."""
+        e, d = cfg.env, cfg.depth
+        return cls(model, e.camera_hfov_deg, e.n_beams, e.range_min_m, e.range_max_m,
+                   band=d.row_band, device=d.device, columns_per_beam=e.camera_columns_per_beam)
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         """uint8 frames (B, H, W, 3) or one (H, W, 3) -> float32 ranges (B, n) or (n,)."""

@@ -165,9 +165,7 @@ class DepthService:
         self.keys = Keys(cfg.run.name)
         self.frame_shape = (e.camera_height, e.camera_width, 3)
         self.max_batch, self.max_wait_s = d.max_batch, d.max_wait_ms / 1000.0
-        self.laser = PseudoLaser(model, e.camera_hfov_deg, e.n_beams, e.range_min_m,
-                                 e.range_max_m, band=d.row_band, device=d.device,
-                                 columns_per_beam=e.camera_columns_per_beam)
+        self.laser = PseudoLaser.from_config(model, cfg)
         self.laser(np.zeros(self.frame_shape, np.uint8))  # warm-up: first query pays nothing
         self._threads = torch.get_num_threads()  # the process's setting (depth.threads)
         self.spin_s = float(spin_s)
