@@ -4,7 +4,7 @@
 # the learning curves, measures depth accuracy and runs the speed benchmarks; then
 # prints RESULTS.md's tables (bench/results_table.py).
 #
-#   bash bench/reproduce.sh            # full: about 3-4 hours on a 2-core CPU machine
+#   bash bench/reproduce.sh            # full: about 5-6 hours on a 2-core CPU machine
 #   bash bench/reproduce.sh --quick    # smoke run of every step (2 policies): ~10 minutes
 #   OUT=somewhere bash bench/reproduce.sh [--quick]   # results folder (default results/)
 #   SHIP=1 bash bench/reproduce.sh     # also copy the trained policies to actors/policies/
@@ -34,18 +34,25 @@ RANDOM_LAYOUTS="--set env.random_layouts=0.75"
 
 # name | world | obs | algo | env steps | extra zenav up arguments | init | select.
 # The steps are those of the shipped policies (camera-env2 was stopped at 113,850 steps
-# by the time budget). init: start from that earlier policy's newest checkpoint
-# (networks, optimisers, replay buffer: transfer from laser to camera). select: ship the
-# checkpoint that does best on validation routes (bench/select_checkpoint.py), not the last.
-CAMERA_MEMORY="--set env.depth_backend=raycast --set env.camera_memory_s=4 --set env.camera_columns_per_beam=5 --set env.laser_noise_std_m=0.03"
+# by the time budget). init: start from that earlier run's checkpoint (networks,
+# optimisers, replay buffer: transfer from laser to camera): the one its selection
+# picked, else its newest. select: ship the checkpoint that does best on 16 validation
+# routes in new random layouts (bench/select_checkpoint.py), not the last.
+# camera-env2-sector is made in three legs, as shipped: ray-cast ranges with 5 columns per
+# beam, then with 15, then the depth network in the loop.
+SECTOR="--set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
+CAMERA_MEMORY="--set env.camera_memory_s=4"
+RAYCAST="--set env.depth_backend=raycast --set env.laser_noise_std_m=0.03"
 POLICIES=(
   "laser-env2|env2|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS"
   "camera-env2|env2|camera|sac|$(steps 113850)|$RANDOM_LAYOUTS"
-  "laser-env2-sector|env2|laser|sac|$(steps 400000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
-  "camera-env2-sector|env2|camera|sac|$(steps 250000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995 $CAMERA_MEMORY --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|laser-env2-sector|select"
+  "laser-env2-sector|env2|laser|sac|$(steps 400000)|$RANDOM_LAYOUTS $SECTOR"
+  "camera-env2-raycast5|env2|camera|sac|$(steps 250000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY $RAYCAST --set env.camera_columns_per_beam=5 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|laser-env2-sector|select"
+  "camera-env2-raycast15|env2|camera|sac|$(steps 100000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY $RAYCAST --set env.camera_columns_per_beam=15 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|camera-env2-raycast5|select"
+  "camera-env2-sector|env2|camera|sac|$(steps 20000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY --set env.camera_columns_per_beam=15|camera-env2-raycast15|"
   "laser-env2-ddpg|env2|laser|ddpg|$(steps 100000)|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
   "laser-env1|env1|laser|sac|$(steps 60000)|$RANDOM_LAYOUTS"
-  "laser-env1-sector|env1|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS --set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=60||select"
+  "laser-env1-sector|env1|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS $SECTOR --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=60||select"
   "laser-env1-paper|env1|laser|sac|$(steps 60000)|"
   "camera-env1|env1|camera|sac|$(steps 30000)|"
 )
@@ -58,11 +65,18 @@ for spec in "${POLICIES[@]}"; do
   run="$OUT/$name"
   rm -rf "$run"
   cmd="zenav up --world $world --obs $obs --algo $algo --steps $steps $extra"
+  start=""
   if [[ -n "${init:-}" ]]; then
     mkdir -p "$run/checkpoints"
-    # shellcheck disable=SC2012  # checkpoint names sort by update count
-    cp "$(ls "$OUT/$init"/checkpoints/ckpt-*.pt | tail -1)" "$run/checkpoints/"
-    cmd="$cmd  (run folder seeded with $init's newest checkpoint)"
+    if [[ -f "$OUT/$init/selection.json" ]]; then
+      start=$($PY -c 'import json, sys; print(json.load(open(sys.argv[1]))["best"])' \
+        "$OUT/$init/selection.json")
+    else
+      # shellcheck disable=SC2012  # checkpoint names sort by update count
+      start=$(ls "$OUT/$init"/checkpoints/ckpt-*.pt | tail -1)
+    fi
+    cp "$start" "$run/checkpoints/"
+    cmd="$cmd  (run folder seeded with $init's checkpoint $(basename "$start"))"
   fi
   echo "== $name: $cmd"
   # shellcheck disable=SC2086  # $extra holds several arguments
@@ -72,7 +86,13 @@ for spec in "${POLICIES[@]}"; do
   $ZENAV plot "$run" --out "$run/curve.png"
   if [[ -n "${select:-}" ]]; then
     mv "$run/policy.npz" "$run/policy-last.npz"
-    $PY bench/select_checkpoint.py "$run" --runs 16 --jobs 2 --eval-arg=--depth --eval-arg=raycast \
+    # the run's own checkpoints, not the one it started from
+    ckpts=()
+    for c in "$run"/checkpoints/ckpt-*.pt; do
+      [[ -n $start && $(basename "$c") == "$(basename "$start")" ]] || ckpts+=("$c")
+    done
+    $PY bench/select_checkpoint.py "${ckpts[@]}" --runs 16 --jobs 2 \
+      --eval-arg=--depth --eval-arg=raycast \
       --json "$run/selection.json" --export "$run/policy.npz"
   fi
   for scenario in eval1 eval2 eval2-long rooms; do
