@@ -7,10 +7,10 @@
 A camera policy drives ``--routes`` held-out office validation routes
 (``zenav eval --world offices``; the default) or runs of an evaluation world (seeds
 0..N-1, as ``zenav eval``: to look into a lost run, not to choose) with the shipped
-depth network in this process. Every frame's network ranges and the robot's pose also feed two more
-scan memories, one that replaces every point in view (``clear_min_m = 0``) and one with
-``--clear-min``, so both are scored on the same path. Each is compared with the laser a
-robot at that pose would have (noise-free), sector by sector:
+depth network in this process. Every frame's network ranges and the robot's pose also
+feed two more scan memories, one that replaces every point in view (``clear_min_m = 0``)
+and one with ``--clear-min``, so both are scored on the same path. Each is compared with
+the laser a robot at that pose would have (noise-free), sector by sector:
 
 - ``missed_near_share``: of the sectors with an obstacle nearer than 0.5 m, the share
   whose scan reads it more than 0.2 m farther (what clips a desk corner);
@@ -148,9 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     half_view = np.radians(cfg.env.camera_hfov_deg) / 2.0
     in_view = np.abs(next(iter(memories.values())).laser_angles) < half_view
     result: dict = {"policy": str(args.policy), "world": args.world, "routes": args.routes,
-                    "steps": steps,
-                    "near_sectors": int((true < NEAR_M).sum()), "near_m": NEAR_M, "missed_by_m": MISSED_BY_M,
-                    "phantom_by_m": PHANTOM_BY_M}
+                    "steps": steps, "near_sectors": int((true < NEAR_M).sum()),
+                    "near_m": NEAR_M, "missed_by_m": MISSED_BY_M, "phantom_by_m": PHANTOM_BY_M}
     for k in variants:
         for name, value in _shares(np.stack(scans[k]), true, in_view).items():
             result[f"{name}_{k}"] = value

@@ -3,7 +3,11 @@ over 180 degrees, including what left the camera's view, and forget what is old.
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +16,7 @@ from actors.env import NavEnv
 from actors.scan_memory import ScanMemory
 from actors.sensors import laser_angles
 from protocol.camera import beam_angles
+from protocol.config import EnvSection
 
 
 def memory(memory_s: float = 2.0, clear_min_m: float = 0.0) -> ScanMemory:
@@ -64,7 +69,6 @@ def test_a_near_point_survives_a_far_misreading_until_it_is_old():
         gone = mem.update(np.full(10, 3.5), (0.0, 0.0, 0.0))
     assert gone.min() == 3.5 and len(mem) == 0
     # the env builds the same memory from its [env] table
-    from protocol.config import EnvSection
     built = ScanMemory.from_config(EnvSection(camera_memory_s=1.0, camera_clear_min_m=0.5))
     assert built.clear_min_m == 0.5 and built.max_age == mem.max_age
     assert built.update(near, (0.0, 0.0, 0.0)) == pytest.approx(seen)
@@ -100,11 +104,6 @@ def test_camera_memory_env_matches_the_laser_after_a_look_around():
 def test_scan_memory_bench_scores_both_memories_on_one_path(tmp_path):
     """``bench/scan_memory.py`` drives the shipped camera policy through the depth network
     and scores the plain memory and the clear_min one against the true laser."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "scan.json"
     proc = subprocess.run(
