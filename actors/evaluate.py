@@ -3,7 +3,7 @@
 One run = reset, then act deterministically with the policy until the last destination
 is reached, a collision, or the route's time limit. Per run: finished destinations,
 final return (sum of rewards), travelling time (simulated seconds), travelling distance
-(metres) and the outcome (``done``, ``collision at destination k``, ``time-out at
+(metres), the closest approach to an obstacle (metres) and the outcome (``done``, ``collision at destination k``, ``time-out at
 destination k``), plus the path for the plot. Runs differ by seed: the seed drives the
 laser noise (``env.laser_noise_std_m``, 1 cm unless set) and the start jitter
 (``env.start_jitter_m``, 5 cm unless set).
@@ -63,6 +63,10 @@ class RunResult:
     travel_time_s: float
     travel_distance_m: float
     outcome: str
+    # closest approach of the robot frame's origin (midway between the wheels) to an
+    # obstacle or wall over the whole path, m (the body's outline lies 0.04 m ahead of
+    # it, 0.07 m beside it and 0.10 m behind it): the margin a policy keeps
+    min_clearance_m: float
     path: list[tuple[float, float]] = field(repr=False)
 
     @property
@@ -91,7 +95,9 @@ def run_once(env, policy: ExportedPolicy, seed: int) -> RunResult:
         outcome = f"time-out at destination {done + 1}"
     return RunResult(seed=seed, finished_destinations=done, destinations=destinations,
                      final_return=total, travel_time_s=info["sim_time_s"],
-                     travel_distance_m=info["travelled_m"], outcome=outcome, path=path)
+                     travel_distance_m=info["travelled_m"], outcome=outcome,
+                     min_clearance_m=float(env.scenario.clearance(np.array(path)).min()),
+                     path=path)
 
 
 def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
@@ -135,7 +141,8 @@ def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
 def _print_run(r: RunResult, i: int, runs: int) -> None:
     print(f"run {i + 1}/{runs}: {r.finished_destinations}/{r.destinations} "
           f"destinations, return {r.final_return:.1f}, {r.travel_time_s:.1f} s, "
-          f"{r.travel_distance_m:.2f} m, {r.outcome}", flush=True)
+          f"{r.travel_distance_m:.2f} m, closest {r.min_clearance_m:.2f} m, {r.outcome}",
+          flush=True)
 
 
 def validation_route(seed: int, world: str = "rooms"):
@@ -170,6 +177,7 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
         "final_return_mean": mean("final_return"),
         "travel_time_s_mean": mean("travel_time_s"),
         "travel_distance_m_mean": mean("travel_distance_m"),
+        "min_clearance_m_mean": mean("min_clearance_m"),
         "shortest_route_m": shortest,
         "seeds": "run i uses seed + i: laser noise "
                  f"{cfg.env.laser_noise_std_m} m and start jitter {cfg.env.start_jitter_m} m",

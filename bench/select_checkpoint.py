@@ -70,7 +70,8 @@ def merged(first: dict, more: dict) -> dict:
     return {**first, "runs": runs, "n_runs": len(runs),
             "all_finished_runs": first["all_finished_runs"] + more["all_finished_runs"],
             **{k: (first[k] * first["n_runs"] + more[k] * more["n_runs"]) / len(runs)
-               for k in ("finished_destinations_mean", "travel_time_s_mean")}}
+               for k in ("finished_destinations_mean", "travel_time_s_mean",
+                         "min_clearance_m_mean")}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
              "routes": report["n_runs"],
              "finished_destinations_mean": report["finished_destinations_mean"],
              "all_finished_runs": report["all_finished_runs"], "collisions": -s[1],
-             "travel_time_s_mean": report["travel_time_s_mean"], "score": s}
+             "travel_time_s_mean": report["travel_time_s_mean"],
+             "min_clearance_m_mean": report["min_clearance_m_mean"], "score": s}
         print(f"{ckpt.name}: {r['finished_destinations_mean']:.2f} destinations, "
               f"{r['all_finished_runs']}/{r['routes']} all done, {r['collisions']} collisions",
               file=sys.stderr, flush=True)  # as each finishes: validation takes minutes

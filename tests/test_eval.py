@@ -35,7 +35,8 @@ def eval_shipped(tmp_path, world: str, runs: int = 2) -> tuple[dict, bytes]:
 def test_eval_on_a_shipped_policy(tmp_path):
     report, png = eval_shipped(tmp_path, "eval1")
     for key in ("runs", "finished_destinations_mean", "all_finished_runs",
-                "final_return_mean", "travel_time_s_mean", "travel_distance_m_mean"):
+                "final_return_mean", "travel_time_s_mean", "travel_distance_m_mean",
+                "min_clearance_m_mean"):
         assert key in report
     assert len(report["runs"]) == report["n_runs"] == 2
     for run in report["runs"]:
@@ -50,6 +51,11 @@ def test_eval_on_a_shipped_policy(tmp_path):
     for run in report["runs"]:
         if run["outcome"] == "done":
             assert run["travel_distance_m"] > report["shortest_route_m"] - 0.2 * 6
+            # the body (0.04 m ahead of the robot frame, 0.07 m beside it) never touched;
+            # eval1's doors leave at most 0.4 m to a side
+            assert 0.04 < run["min_clearance_m"] < 0.4
+        elif run["outcome"].startswith("collision"):
+            assert run["min_clearance_m"] < 0.13  # touching: within the body's reach
     assert len(png) > 10_000
 
 
