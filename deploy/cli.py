@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
-from typing import Sequence
+import threading
+from typing import Any, Sequence
 
 from protocol.cli_args import add_config_arguments  # noqa: F401  (re-exported)
 
@@ -37,6 +39,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt."""
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    # Further SIGTERMs must not cut short the clean-up this one starts (children
+    # stopped, sessions closed, files flushed), so they are ignored from here on.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise Terminated()
+
+
 def _top_help() -> str:
     width = max(map(len, COMMANDS))
     rows = "\n".join(f"  {n:<{width}}  {h}" for n, (_, h) in COMMANDS.items())
@@ -59,13 +72,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(rest)
     from protocol.config import ConfigError
 
+    # A SIGTERM unwinds like Ctrl-C, through every ``finally`` and ``with``: a command
+    # that started children (``zenav eval``'s depth service) stops them. Long-running
+    # roles (``up``, ``router``, ``actors``, ...) install their own handler over this.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return int(module.run(args) or 0)
     except ConfigError as exc:
         print(f"zenav {name}: configuration error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         return 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

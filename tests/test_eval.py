@@ -188,3 +188,40 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     proc = subprocess.run([*script, str(tmp_path), "--jobs", "0"], cwd=root,
                           capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode != 0 and "--jobs must be at least 1" in proc.stderr
+
+
+@pytest.mark.skipif("camera-env2-sector" not in shipped_policies(),
+                    reason="no shipped camera-env2-sector")
+def test_sigterm_stops_eval_and_its_depth_service(tmp_path):
+    """A camera ``zenav eval`` runs the depth service as a child process; SIGTERM (a
+    job scheduler, ``timeout``, a killed parent) must stop it too, not orphan it."""
+    import signal
+    import time
+
+    log = tmp_path / "eval.log"
+    with open(log, "w") as out:  # its own process group: children would be left in it
+        proc = subprocess.Popen(
+            [sys.executable, "-u", "-m", "deploy.cli", "eval", "--policy",
+             "camera-env2-sector", "--world", "eval1", "--runs", "5"],
+            stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while "depth service up" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM, log.read_text()
+        deadline = time.monotonic() + 10
+        while True:  # the group empties once the depth service and its helpers are gone
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            assert time.monotonic() < deadline, "zenav eval left child processes running"
+            time.sleep(0.2)
+        assert "depth service stopping" in log.read_text()
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
