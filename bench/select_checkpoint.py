@@ -105,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
              "travel_time_s_mean": report["travel_time_s_mean"],
              "min_clearance_m_mean": report["min_clearance_m_mean"], "score": s}
         print(f"{ckpt.name}: {r['finished_destinations_mean']:.2f} destinations, "
-              f"{r['all_finished_runs']}/{r['routes']} all done, {r['collisions']} collisions",
+              f"{r['all_finished_runs']}/{r['routes']} all done, {r['collisions']} collisions, "
+              f"closest {r['min_clearance_m_mean']:.3f} m (mean of runs)",
               file=sys.stderr, flush=True)  # as each finishes: validation takes minutes
         return r
 

@@ -165,6 +165,7 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     assert ExportedPolicy.load(exported).version == best["updates"]
     for r in rows:
         assert 0 <= r["finished_destinations_mean"] <= 6 and r["travel_time_s_mean"] >= 0
+        assert 0.03 < r["min_clearance_m_mean"] < 3.0  # the body never enters an obstacle
     # two stages on office routes: the best of the first is driven on 2 more routes and
     # ranked on all 3
     proc = subprocess.run(
@@ -178,6 +179,7 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     assert second["checkpoint"] == first["checkpoint"] == result["best"]
     assert second["routes"] == 3 and first["routes"] == 1
     assert 0 <= second["all_finished_runs"] <= 3
+    assert 0.03 < second["min_clearance_m_mean"] < 3.0  # merged over its 3 routes
     proc = subprocess.run([*script, str(tmp_path), "--top", "1"], cwd=root,
                           capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode != 0 and "go together" in proc.stderr
