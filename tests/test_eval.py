@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -197,9 +199,6 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
 def test_sigterm_stops_eval_and_its_depth_service(tmp_path):
     """A camera ``zenav eval`` runs the depth service as a child process; SIGTERM (a
     job scheduler, ``timeout``, a killed parent) must stop it too, not orphan it."""
-    import signal
-    import time
-
     log = tmp_path / "eval.log"
     with open(log, "w") as out:  # its own process group: children would be left in it
         proc = subprocess.Popen(
