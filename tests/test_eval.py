@@ -8,13 +8,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from actors.evaluate import resolve_policy, shipped_policies
 from protocol.policy import PolicyError
+from protocol.session import wait_for
 
 
 def test_unknown_policy_names_the_shipped_ones():
@@ -54,7 +54,7 @@ def test_eval_on_a_shipped_policy(tmp_path):
         if run["outcome"] == "done":
             assert run["travel_distance_m"] > report["shortest_route_m"] - 0.2 * 6
             # the body (0.04 m ahead of the robot frame, 0.07 m beside it) never touched;
-            # eval1's doors leave at most 0.4 m to a side
+            # eval1's routes pass desks and doors (the laser policy keeps 0.15 m)
             assert 0.04 < run["min_clearance_m"] < 0.4
         elif run["outcome"].startswith("collision"):
             assert run["min_clearance_m"] < 0.13  # touching: within the body's reach
@@ -205,21 +205,20 @@ def test_sigterm_stops_eval_and_its_depth_service(tmp_path):
             [sys.executable, "-u", "-m", "deploy.cli", "eval", "--policy",
              "camera-env2-sector", "--world", "eval1", "--runs", "5"],
             stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    def group_empty() -> bool:  # once the depth service and its helpers are gone
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
     try:
-        deadline = time.monotonic() + 120
-        while "depth service up" not in log.read_text():
-            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
-            time.sleep(0.2)
+        wait_for(lambda: "depth service up" in log.read_text() or proc.poll() is not None,
+                 120, poll_s=0.2)
+        assert proc.poll() is None and "depth service up" in log.read_text(), log.read_text()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 128 + signal.SIGTERM, log.read_text()
-        deadline = time.monotonic() + 10
-        while True:  # the group empties once the depth service and its helpers are gone
-            try:
-                os.killpg(proc.pid, 0)
-            except ProcessLookupError:
-                break
-            assert time.monotonic() < deadline, "zenav eval left child processes running"
-            time.sleep(0.2)
+        assert wait_for(group_empty, 10, poll_s=0.2), "zenav eval left child processes running"
         assert "depth service stopping" in log.read_text()
     finally:
         try:
