@@ -21,7 +21,8 @@ m/s and angular speed ``w = a1 w_max`` rad/s (CCW positive), held for ``control_
 
 Reward (Tran & Ly), checked in the paper's order: ``r_arrive`` when the goal distance
 ``d_{t+1} <= goal_tolerance_m``; else ``r_collision`` when the bumper fired during the
-step; else ``c_r (d_t - d_{t+1})``.
+step (in training worlds, also when the body came within ``bumper_margin_m`` of an
+obstacle); else ``c_r (d_t - d_{t+1})``.
 
 Episodes. Training worlds (a ``[goal_region]``): on arrival a new random goal is drawn and
 the episode goes on; a collision terminates; ``max_episode_steps`` truncates; reset puts
@@ -53,6 +54,7 @@ import numpy as np
 from gymnasium import spaces
 
 from actors.layouts import Reachable, room_layout
+from actors.robot import body_outline
 from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.scan_memory import ScanMemory
 from actors.sensors import DepthBackend, OracleDepth
@@ -198,6 +200,9 @@ class NavEnv(gym.Env):
         cfg = self.cfg
         collided = self.world.step(self._v_mid + self._v_half * a0, cfg.w_max * a1)
         x, y, yaw = self.world.pose()
+        if cfg.bumper_margin_m > 0.0 and not collided and not self.scenario.is_evaluation:
+            collided = bool(self.scenario.clearance(body_outline(x, y, yaw)).min()
+                            < cfg.bumper_margin_m)
         self._travelled += math.hypot(x - self._pose[0], y - self._pose[1])
         self._pose = (x, y, yaw)
         self._steps += 1

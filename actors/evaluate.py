@@ -63,9 +63,8 @@ class RunResult:
     travel_time_s: float
     travel_distance_m: float
     outcome: str
-    # closest approach of the robot frame's origin (midway between the wheels) to an
-    # obstacle or wall over the whole path, m (the body's outline lies 0.04 m ahead of
-    # it, 0.07 m beside it and 0.10 m behind it): the margin a policy keeps
+    # closest approach of the body's outline (robot.body_outline) to an obstacle or wall
+    # over the whole path, m; 0 = touching: the margin a policy keeps
     min_clearance_m: float
     path: list[tuple[float, float]] = field(repr=False)
 
@@ -78,12 +77,13 @@ def run_once(env, policy: ExportedPolicy, seed: int) -> RunResult:
     """Drive one run of ``env`` (a NavEnv on an evaluation world) with ``policy``."""
     obs, info = env.reset(seed=seed)
     destinations = len(env.scenario.route.destinations)
-    path = [tuple(info["position"])]
+    path, yaws = [tuple(info["position"])], [info["yaw"]]
     total = 0.0
     while True:
         obs, reward, terminated, truncated, info = env.step(policy.act(obs, deterministic=True))
         total += reward
         path.append(tuple(info["position"]))
+        yaws.append(info["yaw"])
         if terminated or truncated:
             break
     done = info["goals_reached"]
@@ -96,8 +96,16 @@ def run_once(env, policy: ExportedPolicy, seed: int) -> RunResult:
     return RunResult(seed=seed, finished_destinations=done, destinations=destinations,
                      final_return=total, travel_time_s=info["sim_time_s"],
                      travel_distance_m=info["travelled_m"], outcome=outcome,
-                     min_clearance_m=float(env.scenario.clearance(np.array(path)).min()),
+                     min_clearance_m=body_clearance(env.scenario, path, yaws),
                      path=path)
+
+
+def body_clearance(scenario, path: list[tuple[float, float]], yaws: list[float]) -> float:
+    """Closest approach (m) of the body's outline to the scenario's obstacles over the
+    poses ``path`` (x, y in m) and ``yaws`` (rad)."""
+    from actors.robot import body_outline
+    outline = np.concatenate([body_outline(x, y, yaw) for (x, y), yaw in zip(path, yaws)])
+    return float(scenario.clearance(outline).min())
 
 
 def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,

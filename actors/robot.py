@@ -13,6 +13,7 @@ import functools
 import math
 from pathlib import Path
 
+import numpy as np
 import pybullet as p
 
 URDF_PATH = Path(__file__).resolve().parent / "assets" / "burger.urdf"
@@ -45,6 +46,22 @@ def mount_position(x: float, y: float, yaw: float,
     c, s = math.cos(yaw), math.sin(yaw)
     mx, my, mz = mount
     return x + c * mx - s * my, y + s * mx + c * my, mz
+
+
+def body_outline(x: float, y: float, yaw: float, spacing_m: float = 0.02) -> np.ndarray:
+    """Points (N, 2) on the outline of the body footprint (:data:`BODY_X_M` by twice
+    :data:`BODY_HALF_WIDTH_M`) of a robot at (x, y, yaw), at most ``spacing_m`` apart, in
+    world metres: with :meth:`Scenario.clearance`, how near the body is to obstacles."""
+    (x0, x1), h = BODY_X_M, BODY_HALF_WIDTH_M
+    corners = np.array([(x0, -h), (x1, -h), (x1, h), (x0, h), (x0, -h)])
+    pts = []
+    for a, b in zip(corners[:-1], corners[1:]):
+        n = max(1, math.ceil(np.linalg.norm(b - a) / spacing_m))
+        pts.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
+    local = np.concatenate(pts)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.stack([x + c * local[:, 0] - s * local[:, 1],
+                     y + s * local[:, 0] + c * local[:, 1]], axis=1)
 
 
 def wheel_speeds(v: float, w: float) -> tuple[float, float]:

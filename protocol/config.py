@@ -82,6 +82,11 @@ class EnvSection:
     c_near: float = _f(0.0, "penalty per step when the nearest range is under near_m, "
                        "growing linearly to c_near at 0 m; 0 = off (paper)", min=0.0)
     near_m: float = _f(0.3, "distance under which c_near applies, m", min=0.01)
+    bumper_margin_m: float = _f(0.0, "training worlds: a step also ends as a collision "
+                                "when the body's outline comes this near an obstacle (m), "
+                                "a virtual bumper that teaches a margin; routes "
+                                "(evaluation) keep the real bumper; 0 = off (paper)",
+                                min=0.0, max=0.5)
     camera_width: int = _f(128, "camera image width, pixels", min=8, max=4096)
     camera_height: int = _f(96, "camera image height, pixels", min=8, max=4096)
     camera_hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",
