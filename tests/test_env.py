@@ -12,7 +12,7 @@ import pytest
 
 import actors  # noqa: F401  (registers zenav/Nav-v0)
 from actors.env import GOAL_DISTANCE_SCALE_M, NavEnv
-from actors.robot import BODY_X_M
+from actors.robot import BODY_HALF_WIDTH_M, BODY_X_M, body_outline
 from actors.scenario import cell_of, free_grid
 from protocol.config import ConfigError, load_config
 
@@ -133,6 +133,52 @@ def test_near_penalty_grows_as_the_nearest_range_shrinks():
         assert nearest[0] > 0.3 > nearest[-1]
     finally:
         env.close()
+
+
+def test_body_outline_measures_the_gap_from_the_body_to_a_wall(env1):
+    """robot.body_outline: its points lie on the footprint's rectangle, and with
+    Scenario.clearance they give the gap from the body to what it faces, whatever the yaw."""
+    pts = body_outline(0.0, 0.0, 0.0)
+    assert pts[:, 0].min() == pytest.approx(BODY_X_M[0]) and pts[:, 0].max() == pytest.approx(BODY_X_M[1])
+    assert np.abs(pts[:, 1]).max() == pytest.approx(BODY_HALF_WIDTH_M)
+    assert np.linalg.norm(np.diff(np.vstack([pts, pts[:1]]), axis=0), axis=1).max() <= 0.02 + 1e-9
+    for gap in (0.03, 0.2):
+        front = env1.scenario.clearance(body_outline(4.0 - BODY_X_M[1] - gap, 0.0, 0.0))
+        side = env1.scenario.clearance(body_outline(0.0, 4.0 - BODY_HALF_WIDTH_M - gap, 0.0))
+        back = env1.scenario.clearance(body_outline(4.0 + BODY_X_M[0] - gap, 0.0, math.pi))
+        for c in (front, side, back):  # env1: an empty 8 x 8 m room, walls at +-4 m
+            assert c.min() == pytest.approx(gap, abs=1e-6)
+
+
+def test_virtual_bumper_ends_training_steps_near_an_obstacle():
+    """env.bumper_margin_m: in a training world a step that ends with the body nearer an
+    obstacle than the margin is a collision (r_collision, terminated); off by default,
+    and routes (evaluation) keep the real bumper only."""
+    env = NavEnv("env1", bumper_margin_m=0.05)
+    plain = NavEnv("env1")
+    try:
+        for e, expect in ((env, "collision"), (plain, "none")):
+            e.reset(seed=0, options={"goal": (-3.0, 0.0)})
+            e.teleport(4.0 - BODY_X_M[1] - 0.04, 0.0, 0.0)  # body 4 cm from the east wall
+            _, reward, terminated, _, info = e.step(STOP)
+            assert info["event"] == expect and terminated == (expect == "collision")
+            if expect == "collision":
+                assert reward == -200.0
+        env.reset(seed=0, options={"goal": (-3.0, 0.0)})
+        env.teleport(4.0 - BODY_X_M[1] - 0.08, 0.0, 0.0)  # 8 cm: outside the margin
+        assert env.step(STOP)[4]["event"] == "none"
+    finally:
+        env.close()
+        plain.close()
+    route = NavEnv("eval1", bumper_margin_m=0.05)
+    try:
+        route.reset(seed=0)
+        pose = (-2.6, -3.0 + BODY_HALF_WIDTH_M + 0.04, 0.0)  # 4 cm from eval1's south wall
+        assert route.scenario.clearance(body_outline(*pose)).min() == pytest.approx(0.04)
+        route.teleport(*pose)
+        assert route.step(STOP)[4]["event"] == "none"
+    finally:
+        route.close()
 
 
 def test_time_limit_truncates_with_timeout():

@@ -53,11 +53,11 @@ def test_eval_on_a_shipped_policy(tmp_path):
     for run in report["runs"]:
         if run["outcome"] == "done":
             assert run["travel_distance_m"] > report["shortest_route_m"] - 0.2 * 6
-            # the body (0.04 m ahead of the robot frame, 0.07 m beside it) never touched;
-            # eval1's routes pass desks and doors (the laser policy keeps 0.15 m)
-            assert 0.04 < run["min_clearance_m"] < 0.4
+            # the body never touched; eval1's routes pass desks and doors closely
+            # (the laser policy keeps 0.05-0.06 m)
+            assert 0.0 < run["min_clearance_m"] < 0.3
         elif run["outcome"].startswith("collision"):
-            assert run["min_clearance_m"] < 0.13  # touching: within the body's reach
+            assert run["min_clearance_m"] < 0.02  # touching
     assert len(png) > 10_000
 
 
@@ -167,7 +167,8 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     assert ExportedPolicy.load(exported).version == best["updates"]
     for r in rows:
         assert 0 <= r["finished_destinations_mean"] <= 6 and r["travel_time_s_mean"] >= 0
-        assert 0.03 < r["min_clearance_m_mean"] < 3.0  # the body never enters an obstacle
+        # 0 = touching (untrained policies collide); the body never sinks into an obstacle
+        assert -0.02 < r["min_clearance_m_mean"] < 3.0
     # two stages on office routes: the best of the first is driven on 2 more routes and
     # ranked on all 3
     proc = subprocess.run(
@@ -181,7 +182,7 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     assert second["checkpoint"] == first["checkpoint"] == result["best"]
     assert second["routes"] == 3 and first["routes"] == 1
     assert 0 <= second["all_finished_runs"] <= 3
-    assert 0.03 < second["min_clearance_m_mean"] < 3.0  # merged over its 3 routes
+    assert -0.02 < second["min_clearance_m_mean"] < 3.0  # merged over its 3 routes
     proc = subprocess.run([*script, str(tmp_path), "--top", "1"], cwd=root,
                           capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode != 0 and "go together" in proc.stderr
