@@ -5,8 +5,9 @@ is reached, a collision, or the route's time limit. Per run: finished destinatio
 final return (sum of rewards), travelling time (simulated seconds), travelling distance
 (metres), the closest approach of the body to an obstacle (metres) and the outcome
 (``done``, ``collision at destination k``, ``time-out at destination k``), plus the path
-for the plot. Runs differ by seed: the seed drives the laser noise (``env.laser_noise_std_m``,
-1 cm unless set) and the start jitter (``env.start_jitter_m``, 5 cm unless set).
+for the plot. Runs differ by seed: the seed drives the laser noise
+(``env.laser_noise_std_m``, 1 cm unless set) and the start jitter
+(``env.start_jitter_m``, 5 cm unless set).
 
 ``world = "rooms"`` is validation: run i drives a route of 6 destinations in a new random
 office-like layout (:func:`actors.layouts.room_route`, seeded by VALIDATION_SEED and
