@@ -105,8 +105,8 @@ def body_clearance(scenario, path: list[tuple[float, float]], yaws: list[float])
     """Closest approach (m) of the body's outline to the scenario's obstacles over the
     poses ``path`` (x, y in m) and ``yaws`` (rad)."""
     from actors.robot import body_outline
-    outline = np.concatenate([body_outline(x, y, yaw) for (x, y), yaw in zip(path, yaws)])
-    return float(scenario.clearance(outline).min())
+    xy = np.asarray(path, dtype=np.float64)
+    return float(scenario.clearance(body_outline(xy[:, 0], xy[:, 1], yaws)).min())
 
 
 def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,

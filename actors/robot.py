@@ -48,20 +48,29 @@ def mount_position(x: float, y: float, yaw: float,
     return x + c * mx - s * my, y + s * mx + c * my, mz
 
 
-def body_outline(x: float, y: float, yaw: float, spacing_m: float = 0.02) -> np.ndarray:
-    """Points (N, 2) on the outline of the body footprint (:data:`BODY_X_M` by twice
-    :data:`BODY_HALF_WIDTH_M`) of a robot at (x, y, yaw), at most ``spacing_m`` apart, in
-    world metres: with :meth:`Scenario.clearance`, how near the body is to obstacles."""
+def _outline(spacing_m: float) -> np.ndarray:
+    """(N, 2) points at most ``spacing_m`` apart on the body footprint, robot frame."""
     (x0, x1), h = BODY_X_M, BODY_HALF_WIDTH_M
     corners = np.array([(x0, -h), (x1, -h), (x1, h), (x0, h), (x0, -h)])
     pts = []
     for a, b in zip(corners[:-1], corners[1:]):
         n = max(1, math.ceil(np.linalg.norm(b - a) / spacing_m))
         pts.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
-    local = np.concatenate(pts)
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.stack([x + c * local[:, 0] - s * local[:, 1],
-                     y + s * local[:, 0] + c * local[:, 1]], axis=1)
+    return np.concatenate(pts)
+
+
+_OUTLINE = _outline(0.02)  # built once: the virtual bumper asks for it every step
+
+
+def body_outline(x, y, yaw) -> np.ndarray:
+    """Points (N, 2) on the outline of the body footprint (:data:`BODY_X_M` by twice
+    :data:`BODY_HALF_WIDTH_M`) of a robot at (x, y, yaw), at most 2 cm apart, in world
+    metres: with :meth:`Scenario.clearance`, how near the body is to obstacles. x, y, yaw
+    may be arrays of poses (m, m, rad): the outlines of all of them, concatenated."""
+    x, y, yaw = (np.asarray(v, dtype=np.float64).reshape(-1, 1) for v in (x, y, yaw))
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx, ly = _OUTLINE[:, 0], _OUTLINE[:, 1]
+    return np.stack([(x + c * lx - s * ly).ravel(), (y + s * lx + c * ly).ravel()], axis=1)
 
 
 def wheel_speeds(v: float, w: float) -> tuple[float, float]:

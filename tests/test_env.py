@@ -142,7 +142,7 @@ def test_body_outline_measures_the_gap_from_the_body_to_a_wall(env1):
     assert (pts[:, 0].min(), pts[:, 0].max()) == pytest.approx(BODY_X_M)
     assert np.abs(pts[:, 1]).max() == pytest.approx(BODY_HALF_WIDTH_M)
     steps = np.linalg.norm(np.diff(np.vstack([pts, pts[:1]]), axis=0), axis=1)
-    assert steps.max() <= 0.02 + 1e-9  # spacing_m's default
+    assert steps.max() <= 0.02 + 1e-9  # at most 2 cm apart
     for gap in (0.03, 0.2):
         front = env1.scenario.clearance(body_outline(4.0 - BODY_X_M[1] - gap, 0.0, 0.0))
         side = env1.scenario.clearance(body_outline(0.0, 4.0 - BODY_HALF_WIDTH_M - gap, 0.0))
