@@ -35,6 +35,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                     "train the depth network on rendered simulator frames"),
     "depth-eval": ("deploy.commands.depth_eval",
                    "pseudo-laser and depth accuracy on the evaluation worlds"),
+    "distill": ("deploy.commands.distill",
+                "teach a camera policy to drive like a laser policy (DAgger)"),
     "certs": ("deploy.commands.certs", "make a CA and per-role TLS certificates"),
 }
 

@@ -1,0 +1,212 @@
+"""DAgger distillation: a camera policy learns to act as a laser policy would.
+
+The teacher is a trained laser policy (it sees the simulator's exact laser). The student
+sees only what the camera gives it (the depth network's pseudo-laser plus the scan
+memory) and is trained by regression onto the teacher's actions, on the states the
+*student* visits (DAgger, Ross et al. 2011): each iteration drives the current student
+in the training world, lets the teacher act instead with probability ``beta`` (halved
+every iteration), labels every visited state with the teacher's action on the laser the
+robot would have seen there, adds those pairs to the dataset and refits the student.
+That labels the states a camera policy reaches by its own mistakes, which plain
+behaviour cloning on the teacher's own paths never sees.
+
+Both policies share the observation layout (10 ranges, goal distance and bearing, last
+action; ``actors.env.NavEnv``), so the teacher's label for a student state is the
+teacher's action on the same observation with the ranges replaced by the laser's.
+
+Readable top to bottom: :func:`collect` (one worker's rollouts), :func:`fit` (the
+regression), :func:`distill` (the loop).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from protocol.config import RunConfig
+from protocol.policy import ExportedPolicy
+
+
+@dataclass
+class DistillSettings:
+    """Knobs of :func:`distill`.
+
+    Attributes:
+        iterations: DAgger rounds (collect, then refit).
+        steps: env steps collected per round, over all workers.
+        beta: probability that the teacher drives a step in round 0; halved each round.
+        action_noise: std of the Gaussian noise added to the driven action (in [-1, 1]
+            units) so that the data covers recoveries from small errors.
+        epochs: passes over the aggregated dataset per refit.
+        batch: regression minibatch.
+        lr: Adam learning rate of the refit.
+        jobs: worker processes (spawned) that collect in parallel.
+        seed: seeds the workers' envs and noise, and the refit's shuffling.
+    """
+
+    iterations: int = 4
+    steps: int = 8000
+    beta: float = 0.5
+    action_noise: float = 0.1
+    epochs: int = 8
+    batch: int = 256
+    lr: float = 3e-4
+    jobs: int = 2
+    seed: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+class LocalDepth:
+    """The depth network in this process (``actors.sensors.DepthBackend``): the same
+    pseudo-laser the depth service computes, without a router, for one env."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        from depth_service.monodepth2_io import load_configured_model
+        from depth_service.pseudo_laser import PseudoLaser
+
+        self.laser = PseudoLaser.from_config(load_configured_model(cfg.depth), cfg)
+
+    def ranges(self, rgb: np.ndarray, depth_gt: np.ndarray | None = None) -> np.ndarray:
+        return self.laser(rgb)
+
+
+def teacher_observation(env, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``obs`` with its ranges replaced by the laser's at the robot's pose (what a
+    laser policy would see in the student's place)."""
+    n = env.cfg.n_beams
+    out = obs.copy()
+    out[:n] = env.world.scan(rng) / env.cfg.range_max_m
+    return out
+
+
+def collect(job: dict[str, Any]) -> dict[str, Any]:
+    """One worker's rollouts: ``job["steps"]`` env steps driven by the student (the
+    teacher with probability ``beta``), each labelled with the teacher's action.
+
+    Returns ``obs`` float32 (N, obs_dim) student observations, ``target`` float32
+    (N, act_dim) teacher actions, and the ``events`` counts (arrivals, collisions, time-outs).
+    """
+    from actors.env import NavEnv
+
+    torch.set_num_threads(1)
+    cfg: RunConfig = job["config"]
+    student = ExportedPolicy.from_arrays(*job["student"])
+    teacher = ExportedPolicy.from_arrays(*job["teacher"])
+    # "service" here means the depth network, run in this process
+    depth = cfg.env.depth_backend
+    env = NavEnv(world=cfg.env.world, obs="camera", config=cfg,
+                 depth_backend=LocalDepth(cfg) if depth == "service" else depth)
+    rng = np.random.default_rng(job["seed"])
+    obs_rows, targets = [], []
+    events: dict[str, int] = {}
+    obs, _ = env.reset(seed=job["seed"])
+    try:
+        for _ in range(job["steps"]):
+            target = teacher.act(teacher_observation(env, obs, rng))
+            obs_rows.append(obs)
+            targets.append(target)
+            a = target if rng.random() < job["beta"] else student.act(obs)
+            if job["action_noise"] > 0.0:
+                a = np.clip(a + rng.normal(0.0, job["action_noise"], a.shape), -1.0, 1.0)
+            obs, _, terminated, truncated, info = env.step(a)
+            if info["event"] != "none":
+                events[info["event"]] = events.get(info["event"], 0) + 1
+            if terminated or truncated:
+                obs, _ = env.reset()
+    finally:
+        env.close()
+    return {"obs": np.asarray(obs_rows, np.float32), "target": np.asarray(targets, np.float32),
+            "events": events}
+
+
+class _Actor(torch.nn.Module):
+    """The exported policy's MLP in torch (same names), deterministic head only."""
+
+    def __init__(self, policy: ExportedPolicy) -> None:
+        super().__init__()
+        self.template = policy
+        self.params = torch.nn.ParameterDict({
+            k.replace(".", "_"): torch.nn.Parameter(torch.from_numpy(v.copy()))
+            for k, v in policy.weights.items()})
+        self.act_fn = {"relu": torch.relu, "elu": torch.nn.functional.elu,
+                       "tanh": torch.tanh}[policy.activation]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.params
+        for i in range(len(self.template.hidden)):
+            x = self.act_fn(x @ p[f"hidden_{i}_weight"].T + p[f"hidden_{i}_bias"])
+        return torch.tanh(x @ p["mu_weight"].T + p["mu_bias"])
+
+    def export(self, version: int) -> ExportedPolicy:
+        weights = {k: self.params[k.replace(".", "_")].detach().numpy().copy()
+                   for k in self.template.weights}
+        meta = {**self.template.meta(), "version": version}
+        return ExportedPolicy.from_arrays(weights, meta)
+
+
+def fit(student: ExportedPolicy, obs: np.ndarray, target: np.ndarray, settings: DistillSettings,
+        rng: np.random.Generator) -> tuple[ExportedPolicy, float]:
+    """Refit ``student`` to ``target`` actions by mean squared error; returns the new
+    policy and the last epoch's mean loss."""
+    net = _Actor(student)
+    opt = torch.optim.Adam(net.parameters(), lr=settings.lr)
+    x, y = torch.from_numpy(obs), torch.from_numpy(target)
+    loss_mean = math.nan
+    for _ in range(settings.epochs):
+        order = torch.from_numpy(rng.permutation(len(x)))
+        total = 0.0
+        for start in range(0, len(x), settings.batch):
+            idx = order[start:start + settings.batch]
+            loss = torch.mean((net(x[idx]) - y[idx]) ** 2)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+        loss_mean = total / len(x)
+    return net.export(student.version + 1), loss_mean
+
+
+def distill(teacher: ExportedPolicy, student: ExportedPolicy, config: RunConfig,
+            settings: DistillSettings,
+            on_round: Callable[[dict[str, Any], ExportedPolicy], None] | None = None
+            ) -> ExportedPolicy:
+    """Run DAgger; returns the final student. ``config`` is the student's camera run
+    configuration (its world, random layouts and sensor); ``on_round(stats, student)``
+    is called after every refit (progress, checkpoints)."""
+    if teacher.obs_dim != student.obs_dim or teacher.act_dim != student.act_dim:
+        raise ValueError(f"teacher ({teacher.obs_dim} obs, {teacher.act_dim} actions) and "
+                         f"student ({student.obs_dim}, {student.act_dim}) differ in shape")
+    rng = np.random.default_rng(settings.seed)
+    obs_all, target_all = [], []
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(settings.jobs) as pool:
+        for it in range(settings.iterations):
+            beta = settings.beta * 0.5 ** it
+            per_job = math.ceil(settings.steps / settings.jobs)
+            jobs = [{"config": config, "student": student.to_arrays(),
+                     "teacher": teacher.to_arrays(), "steps": per_job, "beta": beta,
+                     "action_noise": settings.action_noise,
+                     "seed": settings.seed * 1000 + it * settings.jobs + j}
+                    for j in range(settings.jobs)]
+            parts = pool.map(collect, jobs)
+            events: dict[str, int] = {}
+            for part in parts:
+                obs_all.append(part["obs"])
+                target_all.append(part["target"])
+                for k, v in part["events"].items():
+                    events[k] = events.get(k, 0) + v
+            obs, target = np.concatenate(obs_all), np.concatenate(target_all)
+            before = float(np.mean((student.act(obs) - target) ** 2))
+            student, loss = fit(student, obs, target, settings, rng)
+            stats = {"round": it, "beta": beta, "samples": len(obs), "events": events,
+                     "mse_before": before, "mse_after": loss}
+            settings.history.append(stats)
+            if on_round is not None:
+                on_round(stats, student)
+    return student
