@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Regenerates every number in RESULTS.md: trains the shipped policies with the
-# distributed system (zenav up), evaluates each on both office scenarios (5 runs), draws
+# distributed system (zenav up) and camera-env2-dagger with zenav distill (DAgger from
+# laser-env2-sector), evaluates each on both office scenarios (5 runs), draws
 # the learning curves, measures depth accuracy and runs the speed benchmarks; then
 # prints RESULTS.md's tables (bench/results_table.py).
 #
-#   bash bench/reproduce.sh            # full: about 5-6 hours on a 2-core CPU machine
+#   bash bench/reproduce.sh            # full: about 6 hours on a 2-core CPU machine
 #   bash bench/reproduce.sh --quick    # smoke run of every step (2 policies): ~10 minutes
 #   OUT=somewhere bash bench/reproduce.sh [--quick]   # results folder (default results/)
 #   SHIP=1 bash bench/reproduce.sh     # also copy the trained policies to actors/policies/
@@ -42,6 +43,7 @@ RANDOM_LAYOUTS="--set env.random_layouts=0.75"
 # beam, then with 15, then the depth network in the loop.
 SECTOR="--set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
 CAMERA_MEMORY="--set env.camera_memory_s=4"
+DAGGER_SET="--set env.random_layouts=0.75 --set env.camera_memory_s=8"
 RAYCAST="--set env.depth_backend=raycast --set env.laser_noise_std_m=0.03"
 POLICIES=(
   "laser-env2|env2|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS"
@@ -59,6 +61,20 @@ POLICIES=(
 
 # --quick: the two main policies only (laser and camera), for a smoke run of each step
 (( QUICK )) && POLICIES=("${POLICIES[@]:0:2}")
+
+# evaluate RUN OBS NAME: both offices, eval2-long and validation routes; ship if SHIP=1
+evaluate() {
+  local run=$1 obs=$2 name=$3 scenario runs
+  for scenario in eval1 eval2 eval2-long rooms; do
+    runs=$RUNS
+    [[ $scenario == rooms ]] && runs=$VAL_RUNS
+    $ZENAV eval --policy "$run/policy.npz" --obs "$obs" --world "$scenario" --runs "$runs" \
+      --json "$run/eval-$scenario.json" --plot "$run/eval-$scenario.png"
+  done
+  if [[ "${SHIP:-0}" == 1 ]]; then
+    $PY bench/ship_policy.py "$run" "$name"
+  fi
+}
 
 for spec in "${POLICIES[@]}"; do
   IFS='|' read -r name world obs algo steps extra init select <<<"$spec"
@@ -95,16 +111,32 @@ for spec in "${POLICIES[@]}"; do
       --eval-arg=--depth --eval-arg=raycast \
       --json "$run/selection.json" --export "$run/policy.npz"
   fi
-  for scenario in eval1 eval2 eval2-long rooms; do
-    runs=$RUNS
-    [[ $scenario == rooms ]] && runs=$VAL_RUNS
-    $ZENAV eval --policy "$run/policy.npz" --obs "$obs" --world "$scenario" --runs "$runs" \
-      --json "$run/eval-$scenario.json" --plot "$run/eval-$scenario.png"
-  done
-  if [[ "${SHIP:-0}" == 1 ]]; then
-    $PY bench/ship_policy.py "$run" "$name"
-  fi
+  evaluate "$run" "$obs" "$name"
 done
+
+# camera-env2-dagger: camera-env2-sector taught by laser-env2-sector (zenav distill, DAgger),
+# the round shipped picked like leg 3's checkpoints, on validation routes built like the
+# offices. --quick: laser-env2 into camera-env2, one short round.
+if (( QUICK )); then
+  TEACHER=laser-env2 STUDENT=camera-env2 DAGGER="--iterations 1 --steps 300" PICK="--runs 1"
+else
+  TEACHER=laser-env2-sector STUDENT=camera-env2-sector DAGGER="--iterations 8 --steps 8000"
+  PICK="--runs 4 --top 3 --more-runs 8"
+fi
+run="$OUT/camera-env2-dagger"
+rm -rf "$run"
+cmd="zenav distill --teacher $TEACHER --student $STUDENT --world env2 $DAGGER_SET $DAGGER"
+echo "== camera-env2-dagger: $cmd"
+# shellcheck disable=SC2086  # $DAGGER_SET and $DAGGER hold several arguments
+$ZENAV distill --teacher "$OUT/$TEACHER/policy.npz" --student "$OUT/$STUDENT/policy.npz" \
+  --world env2 $DAGGER_SET $DAGGER --out "$run"
+echo "$cmd, then python bench/select_checkpoint.py ROUNDS --world offices $PICK" > "$run/command.txt"
+cp "$run/distill.png" "$run/curve.png"
+mv "$run/policy.npz" "$run/policy-last.npz"
+# shellcheck disable=SC2086  # $PICK holds several arguments
+$PY bench/select_checkpoint.py "$run"/round-*.npz --world offices $PICK --jobs 2 \
+  --json "$run/selection.json" --export "$run/policy.npz"
+evaluate "$run" camera camera-env2-dagger
 
 echo "== depth accuracy"
 $ZENAV depth-eval --frames "$FRAMES" --json "$OUT/depth-eval.json" --plot "$OUT/depth-eval.png" \

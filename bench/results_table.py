@@ -33,11 +33,13 @@ PAPER = {
 }
 SCENARIOS = ("eval1", "eval2", "eval2-long", "rooms")
 # (camera policy, laser policy of the same recipe) compared on time and distance
-CAMERA_LASER_PAIRS = [("camera-env2", "laser-env2"), ("camera-env2-sector", "laser-env2-sector")]
+CAMERA_LASER_PAIRS = [("camera-env2", "laser-env2"), ("camera-env2-sector", "laser-env2-sector"),
+                      ("camera-env2-dagger", "laser-env2-sector")]
 PAPER_MIN_PER_10K = 45.0
 # Shipped policies first, in the paper's order; other run folders follow by name.
 ORDER = ["laser-env1", "laser-env1-sector", "laser-env1-paper", "camera-env1", "laser-env2",
-         "laser-env2-sector", "camera-env2", "camera-env2-sector", "laser-env2-ddpg"]
+         "laser-env2-sector", "camera-env2", "camera-env2-sector", "camera-env2-dagger",
+         "laser-env2-ddpg"]
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -84,7 +86,9 @@ def _label(run: Path, summary: dict[str, Any] | None) -> str:
     if algo.get("gamma", 0.99) != 0.99:
         extra += f" + discount {algo['gamma']:g}"
     world = summary["world"].replace("env", "Env-")
-    return f"{summary['obs']} {summary['algo'].upper()} + {world}{extra}"
+    # zenav distill's policies: a SAC camera policy, taught by a SAC laser policy
+    method = "SAC + DAgger" if summary["algo"] == "dagger" else summary["algo"].upper()
+    return f"{summary['obs']} {method} + {world}{extra}"
 
 
 def collect(folder: Path) -> dict[str, Any]:

@@ -3,7 +3,8 @@
     python bench/select_checkpoint.py CKPT_OR_DIR_OR_RUN_DIR... [--runs 6] [--jobs 1]
         [--world rooms|offices] [--top K --more-runs M] [--json FILE] [--export FILE.npz]
 
-Every checkpoint (``.pt`` files, or every ``ckpt-*.pt`` in the folders given) is driven
+Every checkpoint (``.pt`` files, or every ``ckpt-*.pt`` in the folders given; policy
+files ``.npz`` too) is driven
 with ``zenav eval --world rooms --runs N``: N routes of 6 destinations in new random
 office layouts (``actors.layouts.room_route``), the same N for every checkpoint.
 ``--world offices`` drives routes built like the evaluation offices instead (three
@@ -136,8 +137,13 @@ def main(argv: list[str] | None = None) -> int:
     result.update(best=best["checkpoint"],
                   best_finished_destinations_mean=best["finished_destinations_mean"])
     if args.export:
-        from learner.checkpoint import policy_from_checkpoint
-        policy, _ = policy_from_checkpoint(best["checkpoint"])
+        best_path = Path(best["checkpoint"])
+        if best_path.suffix == ".npz":  # already a policy (zenav distill's rounds)
+            from protocol.policy import ExportedPolicy
+            policy = ExportedPolicy.load(best_path)
+        else:
+            from learner.checkpoint import policy_from_checkpoint
+            policy, _ = policy_from_checkpoint(best_path)
         policy.save(args.export)
         result["exported"] = args.export
     text = json.dumps(result, indent=2)

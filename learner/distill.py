@@ -205,7 +205,8 @@ def distill(teacher: ExportedPolicy, student: ExportedPolicy, config: RunConfig,
             before = float(np.mean((student.act(obs) - target) ** 2))
             student, loss = fit(student, obs, target, settings, rng)
             stats = {"round": it, "beta": beta, "samples": len(obs), "events": events,
-                     "mse_before": before, "mse_after": loss}
+                     "mse_before": before, "mse_after": loss,
+                     "minibatches": settings.epochs * math.ceil(len(obs) / settings.batch)}
             settings.history.append(stats)
             if on_round is not None:
                 on_round(stats, student)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,8 @@ from actors.evaluate import resolve_policy, shipped_policies
 from learner.distill import DistillSettings, distill, fit, teacher_observation
 from protocol.config import RunConfig
 from protocol.policy import ExportedPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.skipif(
     not {"laser-env2-sector", "camera-env2-sector"} <= set(shipped_policies()),
@@ -102,7 +105,7 @@ def zenav_distill(tmp_path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "deploy.cli", "distill", "--teacher", "laser-env2-sector",
          "--student", "camera-env2-sector", "--out", str(tmp_path / "out"), *args],
-        capture_output=True, text=True, timeout=300, check=False)
+        cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
 
 
 def test_zenav_distill_writes_a_policy_that_zenav_eval_drives(tmp_path):
@@ -113,6 +116,8 @@ def test_zenav_distill_writes_a_policy_that_zenav_eval_drives(tmp_path):
     record = json.loads((out / "distill.json").read_text())
     assert record["teacher"] == "laser-env2-sector" and len(record["rounds"]) == 1
     assert (out / "round-0.npz").is_file()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env_steps"] == 100 and summary["obs"] == "camera" and summary["wall_s"] > 0
     assert (out / "distill.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the run folder's config.toml carries the student's camera sensor to zenav eval
     report = tmp_path / "eval.json"
@@ -123,6 +128,15 @@ def test_zenav_distill_writes_a_policy_that_zenav_eval_drives(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "env.camera_memory_s = 4.0" in proc.stdout
     assert json.loads(report.read_text())["obs"] == "camera"
+    # the rounds are candidates for bench/select_checkpoint.py, which exports the best
+    best = tmp_path / "best.npz"
+    proc = subprocess.run(
+        [sys.executable, "bench/select_checkpoint.py", str(out / "round-0.npz"), "--runs", "1",
+         "--eval-arg=--depth", "--eval-arg=raycast", "--export", str(best)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    np.testing.assert_array_equal(ExportedPolicy.load(best).weights["mu.weight"],
+                                  ExportedPolicy.load(out / "round-0.npz").weights["mu.weight"])
 
 
 @pytest.mark.parametrize("args, message", [

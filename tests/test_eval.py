@@ -132,6 +132,9 @@ def test_evaluation_uses_the_training_runs_sensor(tmp_path):
     assert mine.env.laser_rays_per_beam == 3
     _, _, shipped = _load_policy("laser-env2-sector")
     assert shipped["laser_rays_per_beam"] == 5 and shipped["obs"] == "laser"
+    # zenav distill's policy keeps its own camera memory (8 s), read from its record
+    _, _, dagger = _load_policy("camera-env2-dagger")
+    assert dagger["camera_memory_s"] == 8.0 and dagger["obs"] == "camera"
 
 
 def test_select_checkpoint_picks_the_best_on_validation(tmp_path):

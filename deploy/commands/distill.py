@@ -5,8 +5,9 @@
 
 The student starts from ``--student`` (a camera policy; its sensor settings are used)
 and sees the depth network's pseudo-laser, run in each worker process. Every round
-writes ``OUT/round-K.npz`` and appends its statistics to ``OUT/distill.json`` (drawn in
-``OUT/distill.png``); the last round is also ``OUT/policy.npz``, ready for ``zenav eval``. See
+writes ``OUT/round-K.npz``, appends its statistics to ``OUT/distill.json`` (drawn in
+``OUT/distill.png``) and updates ``OUT/summary.json`` (as ``zenav up`` does); the last
+round is also ``OUT/policy.npz``, ready for ``zenav eval``. See
 :mod:`learner.distill` for the algorithm.
 """
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from protocol.cli_args import add_config_arguments
@@ -74,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
           f"{args.depth} depth) on {args.world}: {args.iterations} rounds of "
           f"{args.steps} steps", flush=True)
 
+    started = time.monotonic()
+
     def on_round(stats: dict, policy) -> None:
         policy.save(out / f"round-{stats['round']}.npz")
         policy.save(out / "policy.npz")
@@ -81,6 +85,13 @@ def run(args: argparse.Namespace) -> int:
                   "world": args.world, "depth": args.depth, "rounds": settings.history}
         (out / "distill.json").write_text(json.dumps(record, indent=2))
         plot_rounds(settings.history, out / "distill.png")
+        # the fields of zenav up's summary.json that bench/ship_policy.py records
+        summary = {"obs": "camera", "algo": "dagger", "world": args.world,
+                   "env_steps": stats["samples"],
+                   "updates": sum(r["minibatches"] for r in settings.history),
+                   "wall_s": time.monotonic() - started, "actors": args.jobs,
+                   "transitions_lost": 0}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
         print(f"round {stats['round']}: beta {stats['beta']:.3f}, {stats['samples']} "
               f"samples, action mse {stats['mse_before']:.4f} -> {stats['mse_after']:.4f}, "
               f"events {stats['events']}", flush=True)
