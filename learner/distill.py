@@ -48,9 +48,10 @@ class DistillSettings:
         lr: Adam learning rate of the refit.
         jobs: worker processes (spawned) that collect in parallel.
         seed: seeds the workers' envs and noise, and the refit's shuffling.
+        history: filled by :func:`distill`, one statistics dict per round.
     """
 
-    iterations: int = 4
+    iterations: int = 8
     steps: int = 8000
     beta: float = 0.5
     action_noise: float = 0.1
