@@ -179,7 +179,10 @@ def distill(teacher: ExportedPolicy, student: ExportedPolicy, config: RunConfig,
             ) -> ExportedPolicy:
     """Run DAgger; returns the final student. ``config`` is the student's camera run
     configuration (its world, random layouts and sensor); ``on_round(stats, student)``
-    is called after every refit (progress, checkpoints)."""
+    is called after every refit (progress, checkpoints). ``stats``: ``round``, ``beta``,
+    ``samples`` (aggregated so far), ``events`` (this round's arrivals, collisions,
+    time-outs), ``mse_before`` (the last round's student on every state so far),
+    ``mse_after`` (the refit's last epoch) and ``minibatches``."""
     if teacher.obs_dim != student.obs_dim or teacher.act_dim != student.act_dim:
         raise ValueError(f"teacher ({teacher.obs_dim} obs, {teacher.act_dim} actions) and "
                          f"student ({student.obs_dim}, {student.act_dim}) differ in shape")

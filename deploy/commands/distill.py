@@ -112,9 +112,11 @@ def plot_rounds(rounds: list[dict], path: Path) -> None:
 
     k = [r["round"] for r in rounds]
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
-    ax.plot(k, [r["mse_before"] for r in rounds], "o-", label="before the refit (new states)")
-    ax.plot(k, [r["mse_after"] for r in rounds], "s-", label="after the refit (all states)")
-    ax.set(xlabel="round", ylabel="action MSE against the teacher", ylim=(0, None))
+    ax.plot(k, [r["mse_before"] for r in rounds], "o-",
+            label="before the refit (last round's student)")
+    ax.plot(k, [r["mse_after"] for r in rounds], "s-", label="after the refit")
+    ax.set(xlabel="round", ylabel="action MSE against the teacher, all states so far",
+           ylim=(0, None))
     ax.legend()
     for event in sorted({e for r in rounds for e in r["events"]}):
         bx.plot(k, [r["events"].get(event, 0) for r in rounds], "o-", label=event)
