@@ -84,7 +84,7 @@ def _shares(scans: np.ndarray, truth: np.ndarray, in_view: np.ndarray
 def main(argv: list[str] | None = None) -> int:
     from actors.env import NavEnv
     from actors.evaluate import apply_sensor, eval_config, validation_route
-    from deploy.commands.eval import _load_policy
+    from deploy.commands.eval import load_policy
     from protocol.config import load_config
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.routes < 1 or args.clear_min <= 0.0:
         parser.error("--routes must be >= 1 and --clear-min > 0")
 
-    policy, path, trained = _load_policy(args.policy)
+    policy, path, trained = load_policy(args.policy)
     cfg = eval_config(load_config(None, []))
     apply_sensor(cfg, trained or {})
     if cfg.env.obs != "camera" or cfg.env.camera_memory_s <= 0.0:

@@ -137,13 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     result.update(best=best["checkpoint"],
                   best_finished_destinations_mean=best["finished_destinations_mean"])
     if args.export:
-        best_path = Path(best["checkpoint"])
-        if best_path.suffix == ".npz":  # already a policy (zenav distill's rounds)
-            from protocol.policy import ExportedPolicy
-            policy = ExportedPolicy.load(best_path)
-        else:
-            from learner.checkpoint import policy_from_checkpoint
-            policy, _ = policy_from_checkpoint(best_path)
+        # zenav eval's own loader: whatever it validated (checkpoint or policy file)
+        from deploy.commands.eval import load_policy
+        policy, _, _ = load_policy(best["checkpoint"])
         policy.save(args.export)
         result["exported"] = args.export
     text = json.dumps(result, indent=2)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -105,7 +106,7 @@ def collect(job: dict[str, Any]) -> dict[str, Any]:
                  depth_backend=LocalDepth(cfg) if depth == "service" else depth)
     rng = np.random.default_rng(job["seed"])
     obs_rows, targets = [], []
-    events: dict[str, int] = {}
+    events: Counter[str] = Counter()
     obs, _ = env.reset(seed=job["seed"])
     try:
         for _ in range(job["steps"]):
@@ -117,7 +118,7 @@ def collect(job: dict[str, Any]) -> dict[str, Any]:
                 a = np.clip(a + rng.normal(0.0, job["action_noise"], a.shape), -1.0, 1.0)
             obs, _, terminated, truncated, info = env.step(a)
             if info["event"] != "none":
-                events[info["event"]] = events.get(info["event"], 0) + 1
+                events[info["event"]] += 1
             if terminated or truncated:
                 obs, _ = env.reset()
     finally:
@@ -127,7 +128,9 @@ def collect(job: dict[str, Any]) -> dict[str, Any]:
 
 
 class _Actor(torch.nn.Module):
-    """The exported policy's MLP in torch (same names), deterministic head only."""
+    """The exported policy's MLP in torch (same names), deterministic head only: plain
+    autograd for a regression (``learner.networks``' actors back-propagate their trunk by
+    hand, for SAC's update)."""
 
     def __init__(self, policy: ExportedPolicy) -> None:
         super().__init__()
@@ -199,16 +202,15 @@ def distill(teacher: ExportedPolicy, student: ExportedPolicy, config: RunConfig,
                      "seed": settings.seed * 1000 + it * settings.jobs + j}
                     for j in range(settings.jobs)]
             parts = pool.map(collect, jobs)
-            events: dict[str, int] = {}
+            events: Counter[str] = Counter()
             for part in parts:
                 obs_all.append(part["obs"])
                 target_all.append(part["target"])
-                for k, v in part["events"].items():
-                    events[k] = events.get(k, 0) + v
+                events.update(part["events"])
             obs, target = np.concatenate(obs_all), np.concatenate(target_all)
             before = float(np.mean((student.act(obs) - target) ** 2))
             student, loss = fit(student, obs, target, settings, rng)
-            stats = {"round": it, "beta": beta, "samples": len(obs), "events": events,
+            stats = {"round": it, "beta": beta, "samples": len(obs), "events": dict(events),
                      "mse_before": before, "mse_after": loss,
                      "minibatches": settings.epochs * math.ceil(len(obs) / settings.batch)}
             settings.history.append(stats)

@@ -336,6 +336,13 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
+def keys_set(overrides: typing.Sequence[str] | None, section: str) -> set[str]:
+    """The keys of ``section`` that ``--set`` overrides name (``["env.obs=camera"]`` ->
+    ``{"obs"}`` for ``"env"``): the user's own, which defaults taken from elsewhere (a
+    policy's training sensor) must not replace."""
+    return {key for sec, key, _ in map(parse_override, overrides or ()) if sec == section}
+
+
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> RunConfig:
     """Defaults, then the TOML file at ``path`` (if any), then ``--set`` overrides."""
     cfg = RunConfig()
@@ -367,7 +374,8 @@ def describe() -> str:
     return "\n".join(lines)
 
 
-__all__ = ["ConfigError", "RunConfig", "load_config", "parse_override", "describe"] + [
+__all__ = ["ConfigError", "RunConfig", "load_config", "parse_override", "keys_set",
+           "describe"] + [
     n for n, v in dict(globals()).items() if isinstance(v, type) and n.endswith("Section")
 ]
 

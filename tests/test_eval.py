@@ -65,7 +65,7 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     """A checkpoint (or a run folder holding one) evaluates like an exported policy."""
     import numpy as np
 
-    from deploy.commands.eval import _load_policy
+    from deploy.commands.eval import load_policy
     from learner import make_agent
     from learner.checkpoint import checkpoint_path, save_checkpoint
     from protocol.config import RunConfig
@@ -75,7 +75,7 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     cfg.env.obs = "camera"
     agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
     path = save_checkpoint(checkpoint_path(tmp_path, 0), agent, None, {"env_steps": 0}, cfg)
-    policy, found, env = _load_policy(str(tmp_path))  # the run folder: newest checkpoint
+    policy, found, env = load_policy(str(tmp_path))  # the run folder: newest checkpoint
     assert found == path and env["obs"] == "camera"
     x = np.random.default_rng(0).uniform(-1, 1, (5, obs_dim(cfg.env))).astype(np.float32)
     expected = agent.export_policy(cfg.hash(), version=0)
@@ -83,20 +83,20 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
         np.testing.assert_allclose(policy.act(row, deterministic=True),
                                    expected.act(row, deterministic=True), atol=1e-6)
     expected.save(tmp_path / "policy.npz")  # a finished run folder: its exported policy
-    _, found, env = _load_policy(str(tmp_path))
+    _, found, env = load_policy(str(tmp_path))
     assert found == tmp_path / "policy.npz" and env is None  # no config.toml beside it
     # a resumed run still training: the policy.npz of its last leg is older than its
     # newest checkpoint, which is what the run folder evaluates
     newer = save_checkpoint(checkpoint_path(tmp_path, 100), agent, None, {"env_steps": 0}, cfg)
     past = (tmp_path / "policy.npz").stat().st_mtime - 60
     os.utime(tmp_path / "policy.npz", (past, past))
-    _, found, _ = _load_policy(str(tmp_path))
+    _, found, _ = load_policy(str(tmp_path))
     assert found == newer
     with pytest.raises(SystemExit, match="no shipped policy"):
-        _load_policy(str(tmp_path / "missing.npz"))
+        load_policy(str(tmp_path / "missing.npz"))
     (tmp_path / "torn.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(SystemExit, match="not a readable checkpoint"):
-        _load_policy(str(tmp_path / "torn.pt"))
+        load_policy(str(tmp_path / "torn.pt"))
 
 
 @pytest.mark.skipif("laser-env2" not in shipped_policies(), reason="no shipped laser-env2")
@@ -115,14 +115,14 @@ def test_evaluation_uses_the_training_runs_sensor(tmp_path):
     evaluated with them: from its run folder's config.toml, or a shipped record's
     ``sensor``; a key the user sets wins."""
     from actors.evaluate import apply_sensor, resolve_policy
-    from deploy.commands.eval import _load_policy
+    from deploy.commands.eval import load_policy
     from protocol.config import RunConfig
 
     trained = RunConfig()
     trained.env.laser_rays_per_beam = 5
     (tmp_path / "config.toml").write_text(trained.to_toml())
     (tmp_path / "policy.npz").write_bytes(resolve_policy("laser-env2").read_bytes())
-    _, _, env = _load_policy(str(tmp_path))
+    _, _, env = load_policy(str(tmp_path))
     cfg = RunConfig()
     assert apply_sensor(cfg, env) == {"laser_rays_per_beam": 5}
     assert cfg.env.laser_rays_per_beam == 5 and cfg.env.obs == "laser"
@@ -130,10 +130,10 @@ def test_evaluation_uses_the_training_runs_sensor(tmp_path):
     mine.env.laser_rays_per_beam = 3
     assert apply_sensor(mine, env, keep={"laser_rays_per_beam"}) == {}
     assert mine.env.laser_rays_per_beam == 3
-    _, _, shipped = _load_policy("laser-env2-sector")
+    _, _, shipped = load_policy("laser-env2-sector")
     assert shipped["laser_rays_per_beam"] == 5 and shipped["obs"] == "laser"
     # zenav distill's policy keeps its own camera memory (8 s), read from its record
-    _, _, dagger = _load_policy("camera-env2-dagger")
+    _, _, dagger = load_policy("camera-env2-dagger")
     assert dagger["camera_memory_s"] == 8.0 and dagger["obs"] == "camera"
 
 

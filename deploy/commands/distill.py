@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from protocol.cli_args import add_config_arguments
-from protocol.config import load_config, parse_override
+from protocol.config import keys_set, load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from actors.evaluate import apply_sensor
-    from deploy.commands.eval import _load_policy
+    from deploy.commands.eval import load_policy
     from learner.distill import DistillSettings, distill
 
     for name in ("iterations", "steps", "epochs", "jobs"):
@@ -59,12 +59,10 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"zenav distill: --{name} must be >= 1, got {getattr(args, name)}")
     if not 0.0 <= args.beta <= 1.0:
         raise SystemExit(f"zenav distill: --beta must be in [0, 1], got {args.beta}")
-    teacher, teacher_path, _ = _load_policy(args.teacher)
-    student, student_path, student_env = _load_policy(args.student)
+    teacher, teacher_path, _ = load_policy(args.teacher)
+    student, student_path, student_env = load_policy(args.student)
     cfg = load_config(args.config, args.overrides)
-    mine = {key for section, key, _ in map(parse_override, args.overrides or ())
-            if section == "env"}
-    apply_sensor(cfg, student_env or {}, mine)
+    apply_sensor(cfg, student_env or {}, keys_set(args.overrides, "env"))
     cfg.env.obs, cfg.env.world, cfg.env.depth_backend = "camera", args.world, args.depth
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from protocol.cli_args import add_config_arguments
-from protocol.config import load_config, parse_override
+from protocol.config import keys_set, load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,11 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from actors.evaluate import apply_sensor, eval_config, evaluate, plot_runs
 
-    policy, path, trained_env = _load_policy(args.policy)
+    policy, path, trained_env = load_policy(args.policy)
     cfg = eval_config(load_config(args.config, args.overrides))
-    mine = {key for section, key, _ in map(parse_override, args.overrides or ())
-            if section == "env"}
-    changed = apply_sensor(cfg, trained_env or {}, mine | ({"obs"} if args.obs else set()))
+    changed = apply_sensor(cfg, trained_env or {},
+                           keys_set(args.overrides, "env") | ({"obs"} if args.obs else set()))
     if args.obs:
         cfg.env.obs = args.obs
     shown = {k: v for k, v in changed.items() if k != "obs"}
@@ -77,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_policy(spec: str):
+def load_policy(spec: str):
     """(policy, path, the ``[env]`` settings it was trained with or None) from a policy
     file, a shipped name, a checkpoint (``.pt``) or a run folder (the newer of its
     ``policy.npz`` and its newest checkpoint)."""
