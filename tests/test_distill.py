@@ -87,7 +87,9 @@ def test_dagger_rounds_aggregate_the_students_states():
     assert [r["beta"] for r in rounds] == [0.5, 0.25]
     assert settings.history == rounds
     assert rounds[0]["mse_after"] < rounds[0]["mse_before"]
-    assert sum(rounds[0]["events"].values()) >= 0
+    for r in rounds:  # counts of the env's events, JSON-ready
+        assert set(r["events"]) <= {"arrived", "collision", "timeout"}
+        assert type(r["events"]) is dict and all(v > 0 for v in r["events"].values())
     assert final is seen[-1][1]
     assert not np.array_equal(final.weights["mu.weight"], student.weights["mu.weight"])
 
