@@ -8,7 +8,7 @@ builds random layouts (arena size, wall height, interior walls, boxes, cylinders
 training worlds; the evaluation worlds ``eval1`` / ``eval2`` are kept for ``zenav
 depth-eval`` and never rendered for training.
 
-Arrays (``N`` frames, camera ``H x W`` = ``env.camera_height x env.camera_width``,
+Arrays (``N`` frames, camera ``H x W`` = ``camera.height x camera.width``,
 ``n`` = ``env.n_beams``):
 
 =========  ==============  =======  ======================================================
@@ -41,7 +41,7 @@ from actors.layouts import random_scenario
 from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.sensors import CAMERA_FAR_M
 from actors.sim import NavWorld
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 
 TRAIN_WORLDS = ("env1", "env2")
 EVAL_WORLDS = ("eval1", "eval2")
@@ -128,8 +128,7 @@ def render_depth_dataset(worlds: Sequence[WorldSpec], n_frames: int, cfg: RunCon
     """
     if n_frames < 1 or not worlds:
         raise ValueError(f"need n_frames >= 1 and at least one world, got {n_frames}, {worlds}")
-    env = cfg.env
-    h, w, n = env.camera_height, env.camera_width, env.n_beams
+    h, w, n = cfg.camera.height, cfg.camera.width, cfg.env.n_beams
     data = {"rgb": np.zeros((n_frames, h, w, 3), np.uint8),
             "depth": np.zeros((n_frames, h, w), np.float32),
             "laser": np.zeros((n_frames, n), np.float32),
@@ -145,7 +144,7 @@ def render_depth_dataset(worlds: Sequence[WorldSpec], n_frames: int, cfg: RunCon
         for k, (scn, count) in enumerate(zip(scenarios, counts)):
             if count == 0:
                 continue
-            with NavWorld(scn, env) as world:
+            with NavWorld(scn, cfg) as world:
                 for x, y, yaw in sample_poses(scn, int(count), rng, near_fraction):
                     if randomise and rng.random() >= DEFAULT_LOOK_PROB:
                         world.randomise_appearance(rng)
@@ -163,8 +162,8 @@ def render_depth_dataset(worlds: Sequence[WorldSpec], n_frames: int, cfg: RunCon
     data["meta"] = np.array(json.dumps({
         "format": DATASET_FORMAT, "seed": seed, "randomise": randomise,
         "near_fraction": near_fraction, "camera_width": w, "camera_height": h,
-        "camera_hfov_deg": env.camera_hfov_deg, "n_beams": n,
-        "range_min_m": env.range_min_m, "range_max_m": env.range_max_m}))
+        "camera_hfov_deg": cfg.camera.hfov_deg, "n_beams": n,
+        "range_min_m": cfg.laser.range_min_m, "range_max_m": cfg.laser.range_max_m}))
     return data
 
 
@@ -197,10 +196,10 @@ def load_dataset(path: str | Path, cfg: RunConfig | None = None) -> dict[str, np
     if meta.get("format") != DATASET_FORMAT:
         raise ValueError(f"{path}: dataset format {meta.get('format')!r}, expected {DATASET_FORMAT!r}")
     if cfg is not None:
-        e = cfg.env
-        want = {"camera_width": e.camera_width, "camera_height": e.camera_height,
-                "camera_hfov_deg": e.camera_hfov_deg, "n_beams": e.n_beams,
-                "range_min_m": e.range_min_m, "range_max_m": e.range_max_m}
+        e = cfg
+        want = {"camera_width": e.camera.width, "camera_height": e.camera.height,
+                "camera_hfov_deg": e.camera.hfov_deg, "n_beams": e.env.n_beams,
+                "range_min_m": e.laser.range_min_m, "range_max_m": e.laser.range_max_m}
         wrong = {k: (meta.get(k), v) for k, v in want.items() if meta.get(k) != v}
         if wrong:
             raise ValueError(f"{path}: rendered with another camera / beams than this run's "

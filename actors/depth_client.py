@@ -24,7 +24,7 @@ import time
 import numpy as np
 import zenoh
 
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import DepthRequest, ProtocolError, decode_depth_reply
 

@@ -21,12 +21,11 @@ m/s and angular speed ``w = a1 w_max`` rad/s (CCW positive), held for ``control_
 
 Reward (Tran & Ly), checked in the paper's order: ``r_arrive`` when the goal distance
 ``d_{t+1} <= goal_tolerance_m``; else ``r_collision`` when the bumper fired during the
-step (in training worlds, also when the body came within ``bumper_margin_m`` of an
-obstacle); else ``c_r (d_t - d_{t+1})``.
+step; else ``c_r (d_t - d_{t+1})``.
 
 Episodes. Training worlds (a ``[goal_region]``): on arrival a new random goal is drawn and
 the episode goes on; a collision terminates; ``max_episode_steps`` truncates; reset puts
-the robot at its start (plus uniform ``start_jitter_m``). With ``env.random_layouts = p``
+the robot at its start (plus uniform ``start_jitter_m``). With ``randomisation.random_layouts = p``
 a share p of the episodes is played in a freshly generated office-like layout
 (:func:`actors.layouts.room_layout`: random start, goals only where the robot can drive)
 instead of the training world, the obstacle randomisation that makes policies transfer
@@ -47,6 +46,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -54,13 +54,12 @@ import numpy as np
 from gymnasium import spaces
 
 from actors.layouts import Reachable, room_layout
-from actors.robot import body_outline
 from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.scan_memory import ScanMemory
 from actors.sensors import DepthBackend, OracleDepth
 from actors.sim import NavWorld
 from protocol.camera import beam_angles
-from protocol.config import ConfigError, RunConfig, apply_table
+from deploy.runtime.config import ConfigError, RunConfig, apply_table
 
 EVENTS = ("none", "arrived", "collision", "timeout")
 # Goal distance that maps to observation 1.0; farther goals saturate. A fixed scale (not
@@ -69,13 +68,18 @@ GOAL_DISTANCE_SCALE_M = 10.0
 _GOAL_TRIES = 64  # candidates drawn per batch when sampling a goal or a start position
 
 
-def env_config(config: RunConfig | None, overrides: dict[str, Any]) -> RunConfig:
-    """A copy of ``config`` (defaults when None) with ``[env]`` keys replaced by
-    ``overrides``, checked exactly like a config file's ``[env]`` table (unknown key,
-    wrong type or out-of-range value -> ConfigError naming the key)."""
+def env_config(config: RunConfig | None, settings: Mapping[str, Any]) -> RunConfig:
+    """A copy of ``config`` (defaults when None) with ``settings`` (``{"section.key":
+    value}``) applied, checked exactly like a config file (unknown key, wrong type or
+    out-of-range value -> ConfigError naming the key)."""
     cfg = copy.deepcopy(config) if config is not None else RunConfig()
-    # protocol.config's table loader: per-key type / range checks, then the cross checks.
-    apply_table(cfg, {"env": overrides}, "NavEnv(**env_overrides)")
+    tables: dict[str, dict[str, Any]] = {}
+    for dotted, value in settings.items():
+        section, _, key = dotted.partition(".")
+        if not key:
+            raise ConfigError(f"NavEnv(settings=...): {dotted!r} is not 'section.key'")
+        tables.setdefault(section, {})[key] = value
+    apply_table(cfg, tables, "NavEnv(settings=...)")
     return cfg
 
 
@@ -86,28 +90,29 @@ class NavEnv(gym.Env):
         world: built-in world (``env1``, ``env2``, ``eval1``, ``eval2``), scenario path,
             or a :class:`~actors.scenario.Scenario` (e.g. a generated layout).
         obs: ``"laser"`` or ``"camera"`` (overrides ``config.env.obs``).
-        config: the run configuration; its ``[env]`` section is used (defaults if None).
-        depth_backend: the camera-mode range source; when None, ``env.depth_backend``
+        config: the run configuration (defaults if None).
+        depth_backend: the camera-mode range source; when None, ``camera.depth_backend``
             decides (``"oracle"`` builds :class:`OracleDepth`; ``"service"`` needs the
             actor process to pass its depth-service client here). A string here sets
-            that ``env.depth_backend`` key.
+            that ``camera.depth_backend`` key.
         render_mode: ``"rgb_array"`` makes :meth:`render` return the camera frame.
         gui: show PyBullet's GUI (needs a display).
-        **env_overrides: ``[env]`` keys, e.g. ``max_episode_steps=200``. (Through
-            ``gym.make``, ``max_episode_steps`` is taken by Gymnasium's own TimeLimit
-            wrapper; pass ``config=`` to set the env's limit and its "timeout" event.)
+        settings: configuration keys on top of ``config``, e.g.
+            ``{"env.max_episode_steps": 200, "laser.noise_std_m": 0.01}``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, world: str | Scenario = "env2", obs: str = "laser", config: RunConfig | None = None,
+    def __init__(self, world: str | Scenario = "env2", obs: str = "laser",
+                 config: RunConfig | None = None,
                  depth_backend: DepthBackend | str | None = None, render_mode: str | None = None,
-                 gui: bool = False, **env_overrides: Any):
+                 gui: bool = False, settings: Mapping[str, Any] | None = None):
+        settings = dict(settings or {})
         if isinstance(depth_backend, str):
-            env_overrides["depth_backend"], depth_backend = depth_backend, None
+            settings["camera.depth_backend"], depth_backend = depth_backend, None
         name = world.name if isinstance(world, Scenario) else str(world)
-        self.config = env_config(config, {**env_overrides, "world": name, "obs": obs})
-        cfg = self.cfg = self.config.env
+        self.config = env_config(config, {**settings, "env.world": name, "env.obs": obs})
+        cfg = self.cfg = self.config
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode {render_mode!r} is not one of "
                              f"{self.metadata['render_modes']}")
@@ -120,7 +125,7 @@ class NavEnv(gym.Env):
         self._layout_world: NavWorld | None = None
         self._reachable: Reachable | None = None
 
-        n = cfg.n_beams
+        n = cfg.env.n_beams
         low = np.concatenate([np.zeros(n + 1), [-1.0, -1.0, -1.0]]).astype(np.float32)
         self.observation_space = spaces.Box(low, np.ones(n + 4, dtype=np.float32),
                                             dtype=np.float32)
@@ -128,18 +133,18 @@ class NavEnv(gym.Env):
 
         route = self.scenario.route
         if route is not None and route.time_limit_s is not None:
-            self.max_steps = max(1, math.ceil(route.time_limit_s / cfg.control_dt_s))
+            self.max_steps = max(1, math.ceil(route.time_limit_s / cfg.robot.control_dt_s))
         else:
-            self.max_steps = cfg.max_episode_steps
+            self.max_steps = cfg.env.max_episode_steps
         # Affine action map a -> (v, w), and the action meaning "stopped".
-        self._v_mid, self._v_half = (cfg.v_max + cfg.v_min) / 2, (cfg.v_max - cfg.v_min) / 2
-        v_stop = min(max(0.0, cfg.v_min), cfg.v_max)
+        self._v_mid, self._v_half = (cfg.robot.v_max + cfg.robot.v_min) / 2, (cfg.robot.v_max - cfg.robot.v_min) / 2
+        v_stop = min(max(0.0, cfg.robot.v_min), cfg.robot.v_max)
         self._stop_action = ((v_stop - self._v_mid) / self._v_half if self._v_half > 0 else 0.0,
                              0.0)
-        self._inv_range = np.float32(1.0 / cfg.range_max_m)
-        self._camera = cfg.obs == "camera"
+        self._inv_range = np.float32(1.0 / cfg.laser.range_max_m)
+        self._camera = cfg.env.obs == "camera"
         self._memory: ScanMemory | None = None  # camera + odometry -> a laser-like scan
-        if self._camera and cfg.camera_memory_s > 0.0:
+        if self._camera and cfg.camera.memory_s > 0.0:
             self._memory = ScanMemory.from_config(cfg)
         self._obs = np.zeros(n + 4, dtype=np.float32)
         self._last_rgb: np.ndarray | None = None
@@ -148,21 +153,21 @@ class NavEnv(gym.Env):
 
     def _make_backend(self, backend: DepthBackend | None) -> DepthBackend | None:
         cfg = self.cfg
-        if cfg.obs != "camera":
+        if cfg.env.obs != "camera":
             return backend
         if backend is not None:
             if not isinstance(backend, DepthBackend):
                 raise TypeError(f"depth_backend {backend!r} has no ranges(rgb, depth_gt) method")
             return backend
-        if cfg.depth_backend == "raycast":
+        if cfg.camera.depth_backend == "raycast":
             return None  # _ranges casts the camera's beams itself
-        if cfg.depth_backend == "service":
-            raise ConfigError("env.depth_backend='service': the depth service client is "
+        if cfg.camera.depth_backend == "service":
+            raise ConfigError("camera.depth_backend='service': the depth service client is "
                               "provided by the actor process; pass it as NavEnv(depth_backend=...) "
-                              "or use env.depth_backend='oracle'")
-        return OracleDepth(cfg.n_beams, cfg.camera_hfov_deg, cfg.range_min_m, cfg.range_max_m,
+                              "or use camera.depth_backend='oracle'")
+        return OracleDepth(cfg.env.n_beams, cfg.camera.hfov_deg, cfg.laser.range_min_m, cfg.laser.range_max_m,
                            band=self.config.depth.row_band,
-                           columns_per_beam=cfg.camera_columns_per_beam)
+                           columns_per_beam=cfg.camera.columns_per_beam)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -198,11 +203,8 @@ class NavEnv(gym.Env):
             raise ValueError(f"action {action!r} is not finite")
         a0, a1 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
         cfg = self.cfg
-        collided = self.world.step(self._v_mid + self._v_half * a0, cfg.w_max * a1)
+        collided = self.world.step(self._v_mid + self._v_half * a0, cfg.robot.w_max * a1)
         x, y, yaw = self.world.pose()
-        if cfg.bumper_margin_m > 0.0 and not collided and not self.scenario.is_evaluation:
-            collided = bool(self.scenario.clearance(body_outline(x, y, yaw)).min()
-                            < cfg.bumper_margin_m)
         self._travelled += math.hypot(x - self._pose[0], y - self._pose[1])
         self._pose = (x, y, yaw)
         self._steps += 1
@@ -210,8 +212,8 @@ class NavEnv(gym.Env):
 
         d0, d1 = self._dist, math.hypot(self._goal[0] - x, self._goal[1] - y)
         terminated = False
-        if d1 <= cfg.goal_tolerance_m:
-            reward, event = cfg.r_arrive, "arrived"
+        if d1 <= cfg.env.goal_tolerance_m:
+            reward, event = cfg.reward.r_arrive, "arrived"
             self._goals_reached += 1
             if self.scenario.is_evaluation and self._goals_reached >= len(
                     self.scenario.route.destinations):
@@ -220,16 +222,10 @@ class NavEnv(gym.Env):
                 self._goal = self._next_goal()
                 d1 = math.hypot(self._goal[0] - x, self._goal[1] - y)
         elif collided:
-            reward, event, terminated = cfg.r_collision, "collision", True
+            reward, event, terminated = cfg.reward.r_collision, "collision", True
         else:
-            reward, event = cfg.c_r * (d0 - d1), "none"
+            reward, event = cfg.reward.c_r * (d0 - d1), "none"
         ranges = self._ranges()
-        if event == "none" and cfg.c_near > 0.0:
-            # closer than near_m to what the sensor sees: a penalty growing linearly to
-            # c_near at contact (not the paper's; keeps a margin from walls and corners)
-            gap = cfg.near_m - float(ranges.min())
-            if gap > 0.0:
-                reward -= cfg.c_near * gap / cfg.near_m
         self._dist = d1
         truncated = not terminated and self._steps >= self.max_steps
         if truncated and event == "none":
@@ -254,7 +250,7 @@ class NavEnv(gym.Env):
     def _ranges(self) -> np.ndarray:
         if not self._camera:
             return self.world.scan(self.np_random)
-        r = np.clip(self._camera_ranges(), self.cfg.range_min_m, self.cfg.range_max_m)
+        r = np.clip(self._camera_ranges(), self.cfg.laser.range_min_m, self.cfg.laser.range_max_m)
         if self._memory is not None:  # the camera's view plus what it saw recently
             return self._memory.update(r, self.world.pose())
         return r.astype(np.float32, copy=False)
@@ -262,19 +258,19 @@ class NavEnv(gym.Env):
     def _camera_ranges(self) -> np.ndarray:
         if self.depth_backend is None:  # raycast: the oracle's ranges without an image
             r = self.world.camera_beam_ranges(*self.world.pose())
-            if self.cfg.laser_noise_std_m > 0.0:
-                r = r + self.np_random.normal(0.0, self.cfg.laser_noise_std_m, len(r))
+            if self.cfg.laser.noise_std_m > 0.0:
+                r = r + self.np_random.normal(0.0, self.cfg.laser.noise_std_m, len(r))
             return r
         rgb, depth = self.world.camera_frame()
         self._last_rgb = rgb
         r = np.asarray(self.depth_backend.ranges(rgb, depth), dtype=np.float32)
-        if r.shape != (self.cfg.n_beams,) or not np.isfinite(r).all():
+        if r.shape != (self.cfg.env.n_beams,) or not np.isfinite(r).all():
             raise ValueError(f"depth backend {type(self.depth_backend).__name__} returned "
-                             f"{r!r}; expected {self.cfg.n_beams} finite ranges")
+                             f"{r!r}; expected {self.cfg.env.n_beams} finite ranges")
         return r
 
     def _observe(self, ranges: np.ndarray) -> np.ndarray:
-        n, o = self.cfg.n_beams, self._obs
+        n, o = self.cfg.env.n_beams, self._obs
         x, y, yaw = self._pose
         np.multiply(ranges, self._inv_range, out=o[:n])
         o[n] = min(self._dist / GOAL_DISTANCE_SCALE_M, 1.0)
@@ -287,7 +283,7 @@ class NavEnv(gym.Env):
         x, y, yaw = self._pose
         info = {"event": event, "goal_distance": self._dist, "position": (x, y), "yaw": yaw,
                 "travelled_m": self._travelled,
-                "sim_time_s": self._steps * self.cfg.control_dt_s,
+                "sim_time_s": self._steps * self.cfg.robot.control_dt_s,
                 "goals_reached": self._goals_reached, "goal": self._goal, "ranges_m": ranges}
         if self._camera:
             info["rgb"] = self._last_rgb
@@ -317,12 +313,12 @@ class NavEnv(gym.Env):
         """Play this episode in the configured world or, with probability
         ``random_layouts`` (training worlds only), in a new random layout (~20 ms)."""
         base = self._base[0]
-        if (base.goal_region is None or self.cfg.random_layouts <= 0.0
-                or self.np_random.random() >= self.cfg.random_layouts):
+        if (base.goal_region is None or self.cfg.randomisation.random_layouts <= 0.0
+                or self.np_random.random() >= self.cfg.randomisation.random_layouts):
             self.scenario, self.world = self._base
             self._reachable = None
             return
-        scn = room_layout(self.np_random, narrow_gaps=self.cfg.narrow_gaps)
+        scn = room_layout(self.np_random)
         if self._layout_world is not None:
             self._layout_world.close()
         self._layout_world = NavWorld(scn, self.cfg)
@@ -330,7 +326,7 @@ class NavEnv(gym.Env):
         self._reachable = Reachable(scn, (scn.start.x, scn.start.y))
 
     def _sample_start(self, x: float, y: float) -> tuple[float, float]:
-        j = self.cfg.start_jitter_m
+        j = self.cfg.randomisation.start_jitter_m
         if j <= 0.0:
             return x, y
         cand = np.array([x, y]) + self.np_random.uniform(-j, j, (_GOAL_TRIES, 2))
@@ -358,7 +354,7 @@ class NavEnv(gym.Env):
             return self._memory.laser_angles.copy()
         if self._camera:
             c = self.cfg
-            return beam_angles(c.n_beams, c.camera_width, c.camera_hfov_deg)
+            return beam_angles(c.env.n_beams, c.camera.width, c.camera.hfov_deg)
         return self.world.laser.angles.copy()
 
     @property

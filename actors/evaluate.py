@@ -6,8 +6,8 @@ final return (sum of rewards), travelling time (simulated seconds), travelling d
 (metres), the closest approach of the body to an obstacle (metres) and the outcome
 (``done``, ``collision at destination k``, ``time-out at destination k``), plus the path
 for the plot. Runs differ by seed: the seed drives the laser noise
-(``env.laser_noise_std_m``, 1 cm unless set) and the start jitter
-(``env.start_jitter_m``, 5 cm unless set).
+(``laser.noise_std_m``, 1 cm unless set) and the start jitter
+(``randomisation.start_jitter_m``, 5 cm unless set).
 
 ``world = "rooms"`` is validation: run i drives a route of 6 destinations in a new random
 office-like layout (:func:`actors.layouts.room_route`, seeded by VALIDATION_SEED and
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.policy import ExportedPolicy, PolicyError
 
 SHIPPED = Path(__file__).parent / "policies"
@@ -189,7 +189,7 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
         "min_clearance_m_mean": mean("min_clearance_m"),
         "shortest_route_m": shortest,
         "seeds": "run i uses seed + i: laser noise "
-                 f"{cfg.env.laser_noise_std_m} m and start jitter {cfg.env.start_jitter_m} m",
+                 f"{cfg.laser.noise_std_m} m and start jitter {cfg.randomisation.start_jitter_m} m",
     }
 
 
@@ -255,10 +255,10 @@ def apply_sensor(cfg: RunConfig, trained: dict[str, Any], keep: set[str] = froze
 def eval_config(cfg: RunConfig) -> RunConfig:
     """The evaluation settings on top of a run config: sensor noise and start jitter
     (so runs differ by seed) unless the config already sets them."""
-    if cfg.env.laser_noise_std_m == 0.0:
-        cfg.env.laser_noise_std_m = EVAL_NOISE_STD_M
-    if cfg.env.start_jitter_m == 0.0:
-        cfg.env.start_jitter_m = EVAL_START_JITTER_M
+    if cfg.laser.noise_std_m == 0.0:
+        cfg.laser.noise_std_m = EVAL_NOISE_STD_M
+    if cfg.randomisation.start_jitter_m == 0.0:
+        cfg.randomisation.start_jitter_m = EVAL_START_JITTER_M
     return cfg
 
 

@@ -5,7 +5,7 @@ Two generators:
 - :func:`random_scenario`: clutter anywhere (interior walls, boxes, cylinders of many
   sizes and heights, random looks). Used for the depth network's training frames
   (``actors.dataset``), where variety of geometry and appearance is what matters.
-- :func:`room_layout`: office-like rooms for navigation training (``env.random_layouts``):
+- :func:`room_layout`: office-like rooms for navigation training (``randomisation.random_layouts``):
   partitions with doors, furniture and pillars, a random start and goals anywhere the
   robot can reach. The evaluation offices (``eval1``, ``eval2``) are never generated or
   used for training; these layouts teach the detours through doors and around desks that
@@ -133,44 +133,9 @@ def _partition(rng: np.random.Generator, fixed: float, lo: float, hi: float,
     return walls, doors
 
 
-def room_layout(rng: np.random.Generator, name: str = "rooms",
-                narrow_gaps: float = 0.0) -> Scenario:
-    """A random office-like layout for navigation training (see :func:`_room_data`);
-    with probability ``narrow_gaps`` it also gets 1-2 desks NARROW_GAP_M from an outer
-    wall (:func:`_narrow_gap_desks`)."""
-    data = _room_data(rng, name)
-    if narrow_gaps > 0.0 and rng.random() < narrow_gaps:  # no draw at 0: same layouts
-        _narrow_gap_desks(rng, data)
-    return parse_scenario(data, f"<{name}>", default_name=name)
-
-
-NARROW_GAP_M = (0.45, 0.7)  # eval2's desk below its top wall leaves 0.6 m
-
-
-def _narrow_gap_desks(rng: np.random.Generator, data: dict[str, Any]) -> None:
-    """Add 1-2 axis-aligned desks (0.6-1.4 x 0.5-0.8 m) along random outer walls of
-    scenario ``data``, NARROW_GAP_M from them: passages a robot may take or must avoid.
-    A desk that would stand within DOOR_KEEP_CLEAR_M of a wall's end or near the start
-    is not added."""
-    hx, hy = (v / 2 for v in data["arena"]["size_m"])
-    start = (data["start"]["x"], data["start"]["y"])
-    for _ in range(int(rng.integers(1, 3))):
-        w, d = float(rng.uniform(0.6, 1.4)), float(rng.uniform(0.5, 0.8))
-        gap = float(rng.uniform(*NARROW_GAP_M))
-        side = int(rng.integers(4))  # 0: bottom, 1: top, 2: left, 3: right
-        along = float(rng.uniform(-1.0, 1.0))
-        if side < 2:
-            cx = along * (hx - w / 2 - DOOR_KEEP_CLEAR_M)
-            cy = (-1 if side == 0 else 1) * (hy - gap - d / 2)
-            size = [w, d]
-        else:
-            cx = (-1 if side == 2 else 1) * (hx - gap - d / 2)
-            cy = along * (hy - w / 2 - DOOR_KEEP_CLEAR_M)
-            size = [d, w]
-        if math.dist((cx, cy), start) - math.hypot(*size) / 2 < ROOM_START_CLEARANCE_M:
-            continue
-        data["boxes"].append({"center": [cx, cy], "size_m": [*size, 0.75], "yaw_deg": 0.0,
-                              "color": _colour(rng), **_texture(rng)})
+def room_layout(rng: np.random.Generator, name: str = "rooms") -> Scenario:
+    """A random office-like layout for navigation training (see :func:`_room_data`)."""
+    return parse_scenario(_room_data(rng, name), f"<{name}>", default_name=name)
 
 
 # Office routes: leg lengths as in eval1 (1.6-2.7 m) and eval2 (2.3-4.6 m), and detours

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (
     NO_POLICY,
@@ -61,11 +61,12 @@ from protocol.messages import (
     decode_weights,
 )
 from protocol.policy import ExportedPolicy, PolicyError
-from protocol.session import (
+from deploy.runtime.session import (
     RECEIPTS_COMPONENT,
     ROUTER_WAIT_S,
     AliveWatcher,
     declare_alive,
+    declare_publisher,
     episodes_publisher,
     metrics_publisher,
     open_session,
@@ -184,10 +185,9 @@ class Actor:
         self._metrics = metrics_publisher(session, self.keys, f"actor-{actor_id}")
         self._camera = None  # sampled camera frames for the recorder (camera mode)
         if (cfg.env.obs == "camera" and cfg.recorder.enabled
-                and cfg.env.depth_backend != "raycast"):  # raycast renders no frames
-            from protocol.mcap_log.recorder import camera_publisher
-
-            self._camera = camera_publisher(session, self.keys, actor_id)
+                and cfg.camera.depth_backend != "raycast"):  # raycast renders no frames
+            # reliable, DROP, low priority: a recording aid must never slow the actor
+            self._camera = declare_publisher(session, self.keys.camera(actor_id), "metrics")
         self._token = declare_alive(session, self.keys, "actor", actor_id)
         self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
         self._acked = 0  # the learner's next expected step of ours (its receipts)
@@ -210,7 +210,7 @@ class Actor:
     # -- weights ----------------------------------------------------------------------
 
     def _depth_backend(self):
-        if self.cfg.env.obs == "camera" and self.cfg.env.depth_backend == "service":
+        if self.cfg.env.obs == "camera" and self.cfg.camera.depth_backend == "service":
             from actors.depth_client import DepthServiceClient, DepthServiceStopped
 
             self.depth = DepthServiceClient(self.session, self.cfg, self.id, stop=self.stop)
@@ -525,7 +525,7 @@ def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
     Under ``zenav up`` SIGINT is ignored (the launcher stops children with SIGTERM so
     they flush their last batch); ``zenav actors`` alone stops on Ctrl-C too.
     """
-    from protocol.config import config_from_toml
+    from deploy.runtime.config import config_from_toml
 
     limit_threads(1)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")

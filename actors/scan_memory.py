@@ -4,9 +4,7 @@ The camera sees 80 degrees; a policy that turns round a desk loses the desk's co
 from view and clips it. :class:`ScanMemory` keeps the camera's recent hits as points in
 the odometry frame (the robot knows its pose: the goal's distance and angle in the state
 need it too), forgets those older than ``memory_s`` and those in the camera's current
-view (seen again, or seen gone; with ``clear_min_m``, only those at least that far
-from the camera: nearer, the depth network's reading is not trusted to clear them), and
-reports per laser sector the nearest point: the scan a laser at ``LASER_MOUNT_M`` would
+view (seen again, or seen gone), and reports per laser sector the nearest point: the scan a laser at ``LASER_MOUNT_M`` would
 give, as far as the camera has seen. This is a local obstacle memory in the spirit of a
 costmap fed by a depth camera.
 
@@ -22,7 +20,7 @@ import numpy as np
 from actors.robot import CAMERA_MOUNT_M, LASER_MOUNT_M, mount_position
 from actors.sensors import laser_angles
 from protocol.camera import beam_angles
-from protocol.config import EnvSection
+from deploy.runtime.config import RunConfig
 
 
 def _bearings(points: np.ndarray, origin: tuple[float, ...], yaw: float
@@ -46,14 +44,11 @@ class ScanMemory:
         range_min, range_max: clip limits (m); a camera range >= range_max is no hit.
         memory_s: how long a point outside the view is kept, s.
         dt_s: seconds between two :meth:`update` calls (the control period).
-        clear_min_m: points nearer the camera than this (m) are not replaced when in
-            view, only forgotten by age: at that range the depth network may read a
-            desk's side as far, a flicker that would erase the desk (0 = replace all).
     """
 
     def __init__(self, camera_angles: np.ndarray, camera_hfov_deg: float,
                  laser_angles: np.ndarray, range_min: float, range_max: float,
-                 memory_s: float, dt_s: float, clear_min_m: float = 0.0):
+                 memory_s: float, dt_s: float):
         self.camera_angles = np.asarray(camera_angles, dtype=np.float64)
         self.half_view = math.radians(camera_hfov_deg) / 2.0
         self.laser_angles = np.asarray(laser_angles, dtype=np.float64)
@@ -62,16 +57,15 @@ class ScanMemory:
         self._lo, self._hi = self.laser_angles - half, self.laser_angles + half
         self.range_min, self.range_max = float(range_min), float(range_max)
         self.max_age = max(1, round(memory_s / dt_s))
-        self.clear_min_m = float(clear_min_m)
         self.reset()
 
     @classmethod
-    def from_config(cls, cfg: EnvSection) -> ScanMemory:
-        """The memory ``[env]`` describes: its camera beams in, its laser's sectors out."""
-        return cls(beam_angles(cfg.n_beams, cfg.camera_width, cfg.camera_hfov_deg),
-                   cfg.camera_hfov_deg, laser_angles(cfg.n_beams, cfg.fov_deg),
-                   cfg.range_min_m, cfg.range_max_m, cfg.camera_memory_s, cfg.control_dt_s,
-                   clear_min_m=cfg.camera_clear_min_m)
+    def from_config(cls, cfg: RunConfig) -> ScanMemory:
+        """The memory the config describes: its camera beams in, its laser's sectors out."""
+        cam, laser = cfg.camera, cfg.laser
+        return cls(beam_angles(cfg.env.n_beams, cam.width, cam.hfov_deg), cam.hfov_deg,
+                   laser_angles(cfg.env.n_beams, laser.fov_deg), laser.range_min_m,
+                   laser.range_max_m, cam.memory_s, cfg.robot.control_dt_s)
 
     def reset(self) -> None:
         """Forget everything (a new episode, or the robot was moved)."""
@@ -83,11 +77,11 @@ class ScanMemory:
         float32 (n,) scan in metres, right to left."""
         x, y, yaw = pose
         eye = np.array(mount_position(x, y, yaw, CAMERA_MOUNT_M)[:2])
-        # forget the old and what the camera sees now, except what is too near to trust
+        # forget the old and what the camera sees now
         keep = self._age < self.max_age
         if len(self._points):
-            dist, bearing = _bearings(self._points, eye, yaw)
-            keep &= (np.abs(bearing) > self.half_view) | (dist < self.clear_min_m)
+            _, bearing = _bearings(self._points, eye, yaw)
+            keep &= np.abs(bearing) > self.half_view
         r = np.asarray(ranges, dtype=np.float64)
         hit = r < self.range_max - 1e-6
         a = yaw + self.camera_angles[hit]

@@ -2,7 +2,7 @@
 Burger robot, its laser and camera.
 
 Each :class:`NavWorld` owns its own physics client (``BulletClient``), so several worlds
-can live in one process. Physics runs at ``env.physics_dt_s``; :meth:`NavWorld.step`
+can live in one process. Physics runs at ``robot.physics_dt_s``; :meth:`NavWorld.step`
 holds one action for ``control_dt_s / physics_dt_s`` physics steps and reports whether the
 bumper fired. Everything is deterministic: :meth:`NavWorld.reset` restores the saved
 physics state (contact caches included) before placing the robot.
@@ -27,7 +27,7 @@ from actors.scenario import Box, Cylinder, Scenario
 from actors.sensors import Camera, Laser, Lighting, cast_rays, laser_angles, sector_ray_angles
 from actors.textures import TEXTURE_NAMES, load_texture, make_pattern
 from protocol.camera import column_angles, sector_columns
-from protocol.config import ConfigError, EnvSection
+from deploy.runtime.config import ConfigError, RunConfig
 
 GRAVITY = 9.81
 
@@ -36,12 +36,12 @@ class GuiUnavailableError(RuntimeError):
     """PyBullet's GUI was asked for on a machine without a display."""
 
 
-def control_substeps(cfg: EnvSection) -> int:
+def control_substeps(cfg: RunConfig) -> int:
     """Physics steps per control step; ``control_dt_s`` must be a multiple of ``physics_dt_s``."""
-    n = round(cfg.control_dt_s / cfg.physics_dt_s)
-    if n < 1 or abs(n * cfg.physics_dt_s - cfg.control_dt_s) > 1e-9:
-        raise ConfigError(f"env.physics_dt_s={cfg.physics_dt_s} must divide "
-                          f"env.control_dt_s={cfg.control_dt_s} into whole steps")
+    n = round(cfg.robot.control_dt_s / cfg.robot.physics_dt_s)
+    if n < 1 or abs(n * cfg.robot.physics_dt_s - cfg.robot.control_dt_s) > 1e-9:
+        raise ConfigError(f"robot.physics_dt_s={cfg.robot.physics_dt_s} must divide "
+                          f"robot.control_dt_s={cfg.robot.control_dt_s} into whole steps")
     return n
 
 
@@ -78,11 +78,11 @@ class NavWorld:
 
     Args:
         scenario: the world to build (see ``actors.scenario``).
-        cfg: the ``[env]`` section (timing, sensors, camera).
+        cfg: the run configuration (its robot timing, laser and camera).
         gui: open PyBullet's GUI window instead of DIRECT mode.
     """
 
-    def __init__(self, scenario: Scenario, cfg: EnvSection, gui: bool = False):
+    def __init__(self, scenario: Scenario, cfg: RunConfig, gui: bool = False):
         self.scenario, self.cfg = scenario, cfg
         self.substeps = control_substeps(cfg)
         self.client = c = _connect(gui)
@@ -90,7 +90,7 @@ class NavWorld:
         # Pyramid (not cone) friction: driving distance and heading agree with cone
         # friction within 1-2 % (measured when choosing it), at half the cost of a
         # physics step while the wheels roll.
-        c.setPhysicsEngineParameter(fixedTimeStep=cfg.physics_dt_s, numSubSteps=0,
+        c.setPhysicsEngineParameter(fixedTimeStep=cfg.robot.physics_dt_s, numSubSteps=0,
                                     deterministicOverlappingPairs=1, enableConeFriction=0)
         self._textures: dict[str, int] = {}
         self._random_pool: list[int] = []  # texture ids for randomise_appearance
@@ -100,12 +100,12 @@ class NavWorld:
         s = scenario.start
         self.robot = Burger(c, s.x, s.y, s.yaw)
         com = c.getDynamicsInfo(self.robot.body, -1)[3]
-        angles = laser_angles(cfg.n_beams, cfg.fov_deg)
+        angles = laser_angles(cfg.env.n_beams, cfg.laser.fov_deg)
         self.laser = Laser(c, self.robot.body,
                            tuple(m - o for m, o in zip(LASER_MOUNT_M, com)),
-                           angles, cfg.range_min_m, cfg.range_max_m, cfg.laser_noise_std_m,
-                           sector_ray_angles(angles, cfg.laser_rays_per_beam, cfg.fov_deg))
-        self.camera = Camera(c, cfg.camera_width, cfg.camera_height, cfg.camera_hfov_deg)
+                           angles, cfg.laser.range_min_m, cfg.laser.range_max_m, cfg.laser.noise_std_m,
+                           sector_ray_angles(angles, cfg.laser.rays_per_beam, cfg.laser.fov_deg))
+        self.camera = Camera(c, cfg.camera.width, cfg.camera.height, cfg.camera.hfov_deg)
         self._step = functools.partial(p.stepSimulation, physicsClientId=c._client)
         self.default_appearance()
         # Saved after one physics step, so that the state includes the wheels' contact
@@ -232,7 +232,7 @@ class NavWorld:
         a = yaw + np.asarray(angles, dtype=np.float64)
         dirs = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
         origins = np.tile([x, y, z], (len(a), 1))
-        return cast_rays(self.client, origins, dirs, self.cfg.range_min_m, self.cfg.range_max_m)
+        return cast_rays(self.client, origins, dirs, self.cfg.laser.range_min_m, self.cfg.laser.range_max_m)
 
     def laser_at(self, x: float, y: float, yaw: float) -> np.ndarray:
         """Noise-free laser scan of a robot standing at (x, y, yaw)."""
@@ -243,10 +243,10 @@ class NavWorld:
         """True ranges along the camera's pseudo-laser beams (``protocol.camera``), cast
         from the camera of a robot at (x, y, yaw): the target a depth backend should hit."""
         cfg = self.cfg
-        cols = sector_columns(cfg.n_beams, cfg.camera_width, cfg.camera_columns_per_beam)
+        cols = sector_columns(cfg.env.n_beams, cfg.camera.width, cfg.camera.columns_per_beam)
         rays = self.ranges_at(*self.camera_eye(x, y, yaw), yaw,
-                              column_angles(cols.reshape(-1), cfg.camera_width,
-                                            cfg.camera_hfov_deg))
+                              column_angles(cols.reshape(-1), cfg.camera.width,
+                                            cfg.camera.hfov_deg))
         return rays.reshape(cols.shape).min(axis=1)
 
     def close(self) -> None:

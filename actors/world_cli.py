@@ -1,6 +1,6 @@
 """``zenav world show WORLD --out FILE.png [--camera] [--gui]``: look at a world.
 
-``WORLD`` ``rooms`` draws random office-like training layouts (``env.random_layouts``,
+``WORLD`` ``rooms`` draws random office-like training layouts (``randomisation.random_layouts``,
 ``actors/layouts.py``): ``--seed S`` picks them, ``--grid N`` draws N x N of them.
 
 Draws the top-down map (walls, obstacles, start pose, numbered destinations or the goal
@@ -18,11 +18,11 @@ import textwrap
 
 import numpy as np
 
-from protocol.config import load_config
+from deploy.runtime.config import load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from protocol.cli_args import add_config_arguments
+    from deploy.runtime.cli_args import add_config_arguments
 
     sub = parser.add_subparsers(dest="action", required=True)
     show = sub.add_parser("show", help="draw a world to a PNG file")
@@ -108,7 +108,7 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
     from actors.scenario import load_scenario
     from actors.sim import NavWorld
 
-    cfg = load_config(config, overrides or []).env
+    cfg = load_config(config, overrides or [])
     if world == ROOMS:
         _show_rooms(out, seed, grid, camera, gui)
         return
@@ -157,7 +157,7 @@ def _start_view(sim) -> tuple[np.ndarray, np.ndarray, tuple]:
     s, cfg = sim.scenario.start, sim.cfg
     rgb, depth = sim.render_camera(s.x, s.y, s.yaw)
     eye = sim.camera_eye(s.x, s.y, s.yaw)
-    angles = beam_angles(cfg.n_beams, cfg.camera_width, cfg.camera_hfov_deg)
+    angles = beam_angles(cfg.env.n_beams, cfg.camera.width, cfg.camera.hfov_deg)
     return rgb, depth, (eye[0], eye[1], s.yaw, angles, sim.camera_beam_ranges(s.x, s.y, s.yaw))
 
 
@@ -172,13 +172,13 @@ def _camera_figure(scn, cfg, rgb: np.ndarray, depth: np.ndarray, beams: tuple):
     ax_rgb, ax_d = fig.add_subplot(1, 3, 2), fig.add_subplot(1, 3, 3)
     ax_rgb.imshow(rgb)
     ax_rgb.set_title(f"camera at the start ({rgb.shape[1]} x {rgb.shape[0]} px, "
-                     f"{cfg.camera_hfov_deg:g} deg)", fontsize=9)
-    im = ax_d.imshow(np.clip(depth, 0.0, 2 * cfg.range_max_m), cmap="magma_r")
+                     f"{cfg.camera.hfov_deg:g} deg)", fontsize=9)
+    im = ax_d.imshow(np.clip(depth, 0.0, 2 * cfg.laser.range_max_m), cmap="magma_r")
     ax_d.set_title("ground-truth z-depth (m); cyan: pseudo-laser samples", fontsize=9)
     fig.colorbar(im, ax=ax_d, fraction=0.036, pad=0.03)
     row = rgb.shape[0] // 2
     for ax in (ax_rgb, ax_d):
-        ax.plot(beam_columns(cfg.n_beams, rgb.shape[1]), [row] * cfg.n_beams, "c|", ms=9,
+        ax.plot(beam_columns(cfg.env.n_beams, rgb.shape[1]), [row] * cfg.env.n_beams, "c|", ms=9,
                 mew=1.5)
         ax.axhline(row, color="cyan", lw=0.5)
         ax.set_xticks([])

@@ -50,7 +50,7 @@ ratios (the two sides measured back to back). The model runs with ``--threads`` 
 JSON object. Usage::
 
     python bench/depth_service.py [--seconds 1] [--rounds 5] [--models small resnet18]
-                                  [--zenoh-mode peer|client] [--spin-ms 0]
+                                  [--zenoh-mode peer|client]
 """
 
 from __future__ import annotations
@@ -86,8 +86,8 @@ def actor_process(cfg_toml: str, actor_id: int, frames: np.ndarray, commands: mp
     the warm-up: whole query cycles from the first such answer to the last; on None leave.
     Spawn target."""
     from actors.depth_client import DepthServiceClient
-    from protocol.config import config_from_toml
-    from protocol.session import open_session
+    from deploy.runtime.config import config_from_toml
+    from deploy.runtime.session import open_session
 
     cfg = config_from_toml(cfg_toml)
     session = open_session(cfg, "actor")
@@ -162,19 +162,19 @@ def render_frames(cfg, n: int = 8) -> np.ndarray:
     return render_depth_dataset(["eval1", "eval2"], n, cfg, seed=0, progress=False)["rgb"]
 
 
-def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode: str,
-                spin_s: float = 0.0) -> dict[str, Any]:
+def bench_model(name: str, seconds: float, threads: int, rounds: int,
+                zenoh_mode: str) -> dict[str, Any]:
     from depth_service.model import build_depth_net
     from depth_service.monodepth2_io import load_configured_model
     from depth_service.pseudo_laser import PseudoLaser
     from depth_service.service import DepthService
-    from protocol.config import RunConfig
-    from protocol.session import free_tcp_endpoint, open_session, start_router
+    from deploy.runtime.config import RunConfig
+    from deploy.runtime.session import free_tcp_endpoint, open_session, start_router
 
     h, w = SIZES[name]
     cfg = RunConfig()
     cfg.run.name = f"bench-{name}"
-    cfg.env.camera_height, cfg.env.camera_width = h, w
+    cfg.camera.height, cfg.camera.width = h, w
     cfg.depth.model, cfg.depth.threads = name, threads
     cfg.zenoh.mode = zenoh_mode
     frames = render_frames(cfg)
@@ -200,7 +200,7 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode
         """k actors through a fresh service: (frames/s, median seconds of its forward
         passes that held k frames; None if none did)."""
         cfg.depth.max_batch = max_batch
-        service = DepthService(cfg, session, model, spin_s=spin_s)
+        service = DepthService(cfg, session, model)
         tag = f"{name}_service_{k}_actors" + ("" if max_batch > 1 else "_unbatched")
         passes: list[tuple[int, float]] = []  # (frames, seconds) of each forward pass
         infer = service.laser.infer
@@ -226,8 +226,6 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode
             record(f"{tag}_round_trip_ms", statistics.mean(a[2] for a in answers))
             record(f"{tag}_retries", sum(a[3] for a in answers))
             record(f"{tag}_model_busy_frac", st.model_s / wall)
-            if spin_s > 0:
-                record(f"{tag}_spin_frac", st.spin_s / wall)
             # batch fill: the last metrics period (under a second) of the run
             record(f"{tag}_batch_fill_ms", service.metrics()["batch_fill_ms_mean"])
         finally:
@@ -237,8 +235,8 @@ def bench_model(name: str, seconds: float, threads: int, rounds: int, zenoh_mode
         return fps, forward_s
 
     # the bare reference: what the service builds around the same model object
-    laser = PseudoLaser(model, cfg.env.camera_hfov_deg, cfg.env.n_beams,
-                        cfg.env.range_min_m, cfg.env.range_max_m, band=cfg.depth.row_band)
+    laser = PseudoLaser(model, cfg.camera.hfov_deg, cfg.env.n_beams,
+                        cfg.laser.range_min_m, cfg.laser.range_max_m, band=cfg.depth.row_band)
     # windows long enough for many batches of the slowest figure (4 frames a pass): the
     # slow model gets proportionally longer ones, and a warm-up of a few passes
     b4_s = probe_forward_s(laser, frames, max(ACTOR_COUNTS))
@@ -297,19 +295,15 @@ def main() -> None:
     parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                         help="session mode of the actors and the service (default: peer, "
                              "the shipped zenoh.mode; client: all through the router)")
-    parser.add_argument("--spin-ms", type=float, default=0.0,
-                        help="DepthService spin_s in ms (default 0: the shipped service; "
-                             "see DepthService)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     out: dict[str, Any] = {"torch": torch.__version__, "threads": args.threads,
                            "cpu_count": os.cpu_count(), "device": "cpu",
                            "zenoh_mode": args.zenoh_mode, "rounds": args.rounds,
-                           "seconds": args.seconds, "spin_ms": args.spin_ms}
+                           "seconds": args.seconds}
     for name in args.models:
-        out.update(bench_model(name, args.seconds, args.threads, args.rounds, args.zenoh_mode,
-                               args.spin_ms / 1000.0))
+        out.update(bench_model(name, args.seconds, args.threads, args.rounds, args.zenoh_mode))
     default = args.models[0]
     for key in [k for k in out if k.startswith("ratio_") and k.endswith(f"_{default}")]:
         out[key[: -len(default) - 1]] = out[key]

@@ -25,7 +25,7 @@ import torch
 
 from learner.replay import ReplayBuffer
 from learner.sac import SAC
-from protocol.config import SACSection
+from deploy.runtime.config import SACSection
 from protocol.policy import ExportedPolicy
 
 OBS_DIM, ACT_DIM, BATCH, FILL = 14, 2, 128, 20_000

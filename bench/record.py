@@ -43,7 +43,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from protocol.config import RunConfig  # noqa: E402
+from deploy.runtime.config import RunConfig  # noqa: E402
 
 RUN = "benchrec"
 OBS_DIM, N_RANGES = 14, 10  # the paper's state; 10 laser beams
@@ -56,7 +56,7 @@ def _publisher(endpoint: str, actors: int, batch_size: int, control: mp.Queue,
     then report ("sent", batches, rows, payload bytes)."""
     from protocol.keys import Keys
     from protocol.messages import TransitionBatch
-    from protocol.session import start_router, transitions_publisher, wait_matching
+    from deploy.runtime.session import start_router, transitions_publisher, wait_matching
 
     router = start_router([endpoint])
     keys = Keys(RUN)
@@ -107,8 +107,8 @@ def _cpu_s() -> float:
 
 def _measure(cfg: RunConfig, path: str, seconds: float, control: mp.Queue,
              done: mp.Queue) -> dict[str, float]:
-    from protocol.mcap_log.recorder import Recorder
-    from protocol.session import wait_for
+    from recorder.recorder import Recorder
+    from deploy.runtime.session import wait_for
 
     rec = Recorder(cfg, path).start()
     cpu0, t0 = _cpu_s(), time.monotonic()
@@ -140,8 +140,8 @@ def _loss_window(cfg: RunConfig, path: str, seconds: float, rate: float, batch_s
     """How long a batch lives only in the recorder's memory (what a SIGKILL would lose):
     publish ``rate`` batches/s while polling the file on disk; at each poll the lag is
     now minus the send time of the newest batch already readable from the file."""
-    from protocol.mcap_log.reader import LogReader
-    from protocol.mcap_log.recorder import Recorder
+    from recorder.reader import LogReader
+    from recorder.recorder import Recorder
 
     rec = Recorder(cfg, path).start()
     lags = []
@@ -164,7 +164,7 @@ def _zenav_up(run_dir: str, steps: int, actors: int, record: bool) -> dict[str, 
     recorder's throughput and CPU share from the file."""
     import subprocess
 
-    from protocol.mcap_log.inspection import inspect_log
+    from recorder.inspection import inspect_log
 
     summary_path = os.path.join(run_dir, "bench_summary.json")
     cmd = [sys.executable, "-m", "deploy.cli", "up", "--obs", "laser", "--actors",
@@ -220,7 +220,7 @@ def main() -> None:
     ap.add_argument("--up-repeats", type=int, default=2)
     args = ap.parse_args()
 
-    from protocol.session import free_tcp_endpoint
+    from deploy.runtime.session import free_tcp_endpoint
 
     ctx = mp.get_context("spawn")
     endpoint = free_tcp_endpoint()

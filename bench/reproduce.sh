@@ -10,7 +10,7 @@
 #   OUT=somewhere bash bench/reproduce.sh [--quick]   # results folder (default results/)
 #   SHIP=1 bash bench/reproduce.sh     # also copy the trained policies to actors/policies/
 #
-# The Env-2 policies and laser-env1 train with env.random_layouts=0.75 (three episodes in
+# The Env-2 policies and laser-env1 train with randomisation.random_layouts=0.75 (three episodes in
 # four in a random office-like layout, actors/layouts.py): without it a policy learns its
 # training world and drives into the first desk of the office scenarios
 # (laser-env1-paper and camera-env1 train as in the paper, for comparison). Each is then
@@ -31,7 +31,7 @@ else
   SCALE=1 RUNS=5 VAL_RUNS=6 FRAMES=400 BENCH=1
 fi
 steps() { if (( SCALE )); then echo "$1"; else echo 1500; fi; }
-RANDOM_LAYOUTS="--set env.random_layouts=0.75"
+RANDOM_LAYOUTS="--set randomisation.random_layouts=0.75"
 
 # name | world | obs | algo | env steps | extra zenav up arguments | init | select.
 # The steps are those of the shipped policies (camera-env2 was stopped at 113,850 steps
@@ -41,17 +41,17 @@ RANDOM_LAYOUTS="--set env.random_layouts=0.75"
 # routes in new random layouts (bench/select_checkpoint.py), not the last.
 # camera-env2-sector is made in three legs, as shipped: ray-cast ranges with 5 columns per
 # beam, then with 15, then the depth network in the loop.
-SECTOR="--set env.laser_rays_per_beam=5 --set env.c_r=100 --set sac.gamma=0.995"
-CAMERA_MEMORY="--set env.camera_memory_s=4"
-DAGGER_SET="--set env.random_layouts=0.75 --set env.camera_memory_s=8"
-RAYCAST="--set env.depth_backend=raycast --set env.laser_noise_std_m=0.03"
+SECTOR="--set laser.rays_per_beam=5 --set reward.c_r=100 --set sac.gamma=0.995"
+CAMERA_MEMORY="--set camera.memory_s=4"
+DAGGER_SET="--set randomisation.random_layouts=0.75 --set camera.memory_s=8"
+RAYCAST="--set camera.depth_backend=raycast --set laser.noise_std_m=0.03"
 POLICIES=(
   "laser-env2|env2|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS"
   "camera-env2|env2|camera|sac|$(steps 113850)|$RANDOM_LAYOUTS"
   "laser-env2-sector|env2|laser|sac|$(steps 400000)|$RANDOM_LAYOUTS $SECTOR"
-  "camera-env2-raycast5|env2|camera|sac|$(steps 250000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY $RAYCAST --set env.camera_columns_per_beam=5 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|laser-env2-sector|select"
-  "camera-env2-raycast15|env2|camera|sac|$(steps 100000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY $RAYCAST --set env.camera_columns_per_beam=15 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|camera-env2-raycast5|select"
-  "camera-env2-sector|env2|camera|sac|$(steps 20000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY --set env.camera_columns_per_beam=15|camera-env2-raycast15|"
+  "camera-env2-raycast5|env2|camera|sac|$(steps 250000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY $RAYCAST --set camera.columns_per_beam=5 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|laser-env2-sector|select"
+  "camera-env2-raycast15|env2|camera|sac|$(steps 100000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY $RAYCAST --set camera.columns_per_beam=15 --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=45|camera-env2-raycast5|select"
+  "camera-env2-sector|env2|camera|sac|$(steps 20000)|$RANDOM_LAYOUTS $SECTOR $CAMERA_MEMORY --set camera.columns_per_beam=15|camera-env2-raycast15|"
   "laser-env2-ddpg|env2|laser|ddpg|$(steps 100000)|$RANDOM_LAYOUTS --set ddpg.hidden=[256,256]"
   "laser-env1|env1|laser|sac|$(steps 60000)|$RANDOM_LAYOUTS"
   "laser-env1-sector|env1|laser|sac|$(steps 250000)|$RANDOM_LAYOUTS $SECTOR --set learner.keep_checkpoints=40 --set learner.checkpoint_every_s=60||select"

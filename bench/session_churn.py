@@ -19,7 +19,7 @@ Modes (``--modes``, each a fresh router + subscriber pair):
   fragmentation);
 - ``shm+trim``: the same, the router and the subscriber calling glibc's
   ``malloc_trim(0)`` once a second (hands freed heap pages back to the kernel);
-- ``noshm``: zenav's configuration (``protocol.session.zenoh_config``: shared memory
+- ``noshm``: zenav's configuration (``deploy.runtime.session.zenoh_config``: shared memory
   off).
 
 Growth is reported per session (least-squares slope over each half of the sessions: a
@@ -73,7 +73,7 @@ def _trimmer(stop: threading.Event) -> None:
 
 
 def _config(endpoint: str, shm: bool):
-    from protocol.config import RunConfig
+    from deploy.runtime.config import RunConfig
 
     cfg = RunConfig()
     cfg.zenoh.mode, cfg.zenoh.connect = "client", [endpoint]
@@ -86,7 +86,7 @@ def serve(role: str, endpoint: str, trim: bool, shm: bool) -> None:
     import zenoh
 
     from protocol.keys import Keys
-    from protocol.session import open_session, start_router, stop_on_signals
+    from deploy.runtime.session import open_session, start_router, stop_on_signals
 
     stop = threading.Event()
     stop_on_signals(stop, (signal.SIGTERM,))
@@ -115,7 +115,7 @@ def publish(endpoint: str, shm: bool, actor_id: int, batches: int) -> None:
 
     from protocol.keys import Keys
     from protocol.messages import TransitionBatch
-    from protocol.session import open_session, transitions_publisher, wait_matching
+    from deploy.runtime.session import open_session, transitions_publisher, wait_matching
 
     cfg = _config(endpoint, shm)
     rng = np.random.default_rng(actor_id)
@@ -162,7 +162,7 @@ def slope(ys: list[float]) -> float:
 
 def measure(mode: str, sessions: int, batches: int, settle_s: float,
             same_process: bool) -> dict:
-    from protocol.session import free_tcp_endpoint
+    from deploy.runtime.session import free_tcp_endpoint
 
     env, trim, shm = MODES[mode]
     endpoint = free_tcp_endpoint()

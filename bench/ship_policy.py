@@ -38,7 +38,7 @@ def record(run: Path, name: str, note: str) -> dict:
            "eval": {}}
     if (run / "config.toml").exists():  # what the policy sees: zenav eval uses the same
         from actors.evaluate import SENSOR_KEYS
-        from protocol.config import load_config
+        from deploy.runtime.config import load_config
 
         env = load_config(run / "config.toml").env
         rec["sensor"] = {k: getattr(env, k) for k in SENSOR_KEYS if k != "obs"}

@@ -52,11 +52,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.procs import rss_mb, terminate
-from protocol.config import load_config
+from deploy.runtime.config import load_config
 from protocol.keys import Keys
 from protocol.messages import ProtocolError, decode_metrics, decode_transitions
-from protocol.session import RECEIPTS_COMPONENT as RECEIPTS
-from protocol.session import free_tcp_endpoint, open_session
+from deploy.runtime.session import RECEIPTS_COMPONENT as RECEIPTS
+from deploy.runtime.session import free_tcp_endpoint, open_session
 
 STARTED = re.compile(r"zenav\.up: (\S+) started \(pid (\d+)\)")
 SOAK_SETTINGS = ["learner.checkpoint_every_s=20"]  # a learner kill loses at most 20 s
@@ -194,7 +194,7 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
     )
     from protocol.spaces import ACT_DIM, obs_dim
 
-    e, n = cfg.env, cfg.actors.batch_size
+    e, n = cfg, cfg.actors.batch_size
     rng = np.random.default_rng(0)
     o = obs_dim(cfg)
     batch = TransitionBatch(
@@ -203,7 +203,7 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
             np.float32), reward=rng.standard_normal(n).astype(np.float32),
         next_obs=rng.random((n, o), dtype=np.float32), terminated=np.zeros(n, bool),
         truncated=np.zeros(n, bool), pose=rng.random((n, 3), dtype=np.float32),
-        ranges_m=rng.random((n, e.n_beams), dtype=np.float32))
+        ranges_m=rng.random((n, e.env.n_beams), dtype=np.float32))
     sizes = {"transition_batch": len(batch.encode()), "transitions_per_batch": n}
     for algo in ("sac", "ddpg"):
         cfg.learner.algo = algo
@@ -223,11 +223,11 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
     for i in range(actors):
         receipts.update({f"actor{1000 + i}_next_step": 1_234_567, f"actor{1000 + i}_credit": 3})
     sizes[f"receipts_{actors}_actors"] = len(Metrics(RECEIPTS, receipts).encode())
-    frame = rng.integers(0, 255, (e.camera_height, e.camera_width, 3), dtype=np.uint8)
+    frame = rng.integers(0, 255, (e.camera.height, e.camera.width, 3), dtype=np.uint8)
     sizes["depth_request"] = len(DepthRequest(7, 99, frame).encode())
-    sizes["depth_reply"] = len(DepthReply(7, 99, rng.random(e.n_beams, dtype=np.float32) + 0.2,
+    sizes["depth_reply"] = len(DepthReply(7, 99, rng.random(e.env.n_beams, dtype=np.float32) + 0.2,
                                           model_ms=3.0, disparity=rng.random(
-                                              e.camera_width, dtype=np.float32)).encode())
+                                              e.camera.width, dtype=np.float32)).encode())
     return sizes
 
 

@@ -39,7 +39,7 @@ import time
 
 import numpy as np
 
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch
 
@@ -55,7 +55,7 @@ def _config(endpoint: str, mode: str) -> RunConfig:
 
 
 def _router(endpoint: str, ready: mp.Event, stop: mp.Event) -> None:
-    from protocol.session import start_router
+    from deploy.runtime.session import start_router
     router = start_router([endpoint])
     ready.set()
     stop.wait()
@@ -66,7 +66,7 @@ def _publisher(endpoint: str, mode: str, batch_size: int, control: mp.Queue,
                done: mp.Queue) -> None:
     """On ("go", key_actor_id, n_batches, fresh) put n_batches on that actor's key:
     encoded one by one as an actor does (fresh) or one payload pre-encoded once."""
-    from protocol.session import open_session, transitions_publisher, wait_matching
+    from deploy.runtime.session import open_session, transitions_publisher, wait_matching
     cfg = _config(endpoint, mode)
     session = open_session(cfg, "actor")
     rng = np.random.default_rng(0)
@@ -140,7 +140,7 @@ def main() -> int:
 
     from learner.ingest import Ingest
     from learner.replay import ReplayBuffer
-    from protocol.session import free_tcp_endpoint, open_session
+    from deploy.runtime.session import free_tcp_endpoint, open_session
 
     endpoint = free_tcp_endpoint()
     ctx = mp.get_context("spawn")

@@ -14,7 +14,7 @@ import sys
 import threading
 from typing import Any, Sequence
 
-from protocol.cli_args import add_config_arguments  # noqa: F401  (re-exported)
+from deploy.runtime.cli_args import add_config_arguments  # noqa: F401  (re-exported)
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -24,11 +24,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("deploy.commands.router", "run the deployment's Zenoh router"),
     "learner": ("deploy.commands.learner", "run the learner (replay buffer + SAC / DDPG)"),
     "actors": ("deploy.commands.actors", "run N actor processes"),
-    "record": ("protocol.mcap_log.record_cli", "record a run's Zenoh traffic to MCAP"),
-    "replay": ("protocol.mcap_log.replay_cli", "republish an MCAP recording on Zenoh"),
-    "inspect": ("protocol.mcap_log.inspect_cli",
+    "record": ("deploy.commands.record", "record a run's Zenoh traffic to MCAP"),
+    "replay": ("deploy.commands.replay", "republish an MCAP recording on Zenoh"),
+    "inspect": ("deploy.commands.inspect",
                 "topics, counts, gaps, episodes and completeness of an MCAP log"),
-    "plot": ("protocol.mcap_log.plot_cli", "learning curves from a run's MCAP log"),
+    "plot": ("deploy.commands.plot", "learning curves from a run's MCAP log"),
     "eval": ("deploy.commands.eval", "drive an evaluation world's destinations with a policy"),
     "depth": ("deploy.commands.depth", "serve depth/infer: camera frames -> pseudo-laser ranges"),
     "depth-train": ("deploy.commands.depth_train",
@@ -72,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"zenav {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(rest)
-    from protocol.config import ConfigError
+    from deploy.runtime.config import ConfigError
 
     # A SIGTERM unwinds like Ctrl-C, through every ``finally`` and ``with``: a command
     # that started children (``zenav eval``'s depth service) stops them. Long-running

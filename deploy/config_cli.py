@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from protocol.cli_args import add_config_arguments
-from protocol.config import describe, load_config
+from deploy.runtime.cli_args import add_config_arguments
+from deploy.runtime.config import describe, load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

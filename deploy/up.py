@@ -23,8 +23,8 @@ from typing import Any
 
 from deploy.progress import ProgressDisplay
 from deploy.supervisor import Supervisor
-from protocol.cli_args import add_config_arguments
-from protocol.config import RunConfig, load_config
+from deploy.runtime.cli_args import add_config_arguments
+from deploy.runtime.config import RunConfig, load_config
 
 log = logging.getLogger("zenav.up")
 
@@ -46,8 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def flag_overrides(args: argparse.Namespace) -> list[str]:
     """The ``--set`` equivalents of the convenience flags (flags win over --set)."""
     # --obs camera means the paper's proposal: ranges from the depth service (a
-    # --set env.depth_backend=oracle still wins, coming later).
-    out = ["env.depth_backend=service"] if args.obs == "camera" else []
+    # --set camera.depth_backend=oracle still wins, coming later).
+    out = ["camera.depth_backend=service"] if args.obs == "camera" else []
     out += list(args.overrides)
     for flag, key in (("actors", "actors.count"), ("obs", "env.obs"),
                       ("algo", "learner.algo"), ("world", "env.world"),
@@ -140,7 +140,8 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
     """Run the whole system until ``steps`` env steps (or a signal); 0 on success."""
     from actors.process import limit_threads, run_actor
     from learner.process import run_learner
-    from protocol.session import (
+    from recorder.reader import load_transitions
+    from deploy.runtime.session import (
         free_tcp_endpoint,
         open_session,
         start_router,
@@ -174,12 +175,13 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
     actor_names = [f"actor-{cfg.actors.first_id + i}" for i in range(count)]
     try:
         # A learner that dies is restarted: it resumes from its newest checkpoint.
-        sup.add("learner", run_learner, toml, str(run_dir), restart=True)
+        sup.add("learner", run_learner, toml, str(run_dir), False, load_transitions,
+                restart=True)
         if cfg.recorder.enabled:
-            from protocol.mcap_log.recorder import run_recorder
+            from recorder.recorder import run_recorder
 
             sup.add("recorder", run_recorder, toml, str(_mcap_path(cfg)))
-        if cfg.env.obs == "camera" and cfg.env.depth_backend == "service":
+        if cfg.env.obs == "camera" and cfg.camera.depth_backend == "service":
             from depth_service.service import run_depth_service
 
             sup.add("depth", run_depth_service, toml)
@@ -245,7 +247,7 @@ def _wait_for_roles(session, cfg: RunConfig, sup: Supervisor, roles: list[str],
     """Block until every role in ``roles`` holds its liveliness token; a child that
     dies meanwhile or a time-out raises RuntimeError naming it."""
     from protocol.keys import Keys
-    from protocol.session import AliveWatcher
+    from deploy.runtime.session import AliveWatcher
 
     watcher = AliveWatcher(session, Keys(cfg.run.name))
     deadline = time.monotonic() + timeout_s

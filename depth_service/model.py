@@ -6,8 +6,8 @@ Variants (same block structure, see :data:`VARIANTS`):
 - ``"resnet18"``: monodepth2 as published, width 1, input 640 x 192 (its KITTI size);
   loads monodepth2's weights.
 - ``"small"`` (the shipped default): every layer at 1/4 of the channels, input
-  128 x 96, the simulator camera's own resolution (``env.camera_width`` x
-  ``env.camera_height``), so no detail is invented or thrown away by resizing.
+  128 x 96, the simulator camera's own resolution (``camera.width`` x
+  ``camera.height``), so no detail is invented or thrown away by resizing.
   Measured on this project's 2-core CPU (torch 2.13, 1 thread,
   ``python bench/depth_model.py``): 0.90 M parameters vs 14.3 M; forward
   5 ms vs 181 ms for one frame, 25 ms vs 1.7 s for a batch of 8 (~35-70x the frames/s),

@@ -39,7 +39,7 @@ import torch
 from depth_service.decoder import DECODER_CHANNELS
 from depth_service.model import DepthNet, VARIANTS, build_depth_net
 from depth_service.resnet import RESNET18_CHANNELS
-from protocol.config import DepthSection
+from deploy.runtime.config import DepthSection
 
 ENCODER_FILE, DECODER_FILE = "encoder.pth", "depth.pth"
 STEREO_SCALE_FACTOR = 5.4  # monodepth2's evaluate_depth.py

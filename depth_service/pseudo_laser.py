@@ -23,7 +23,7 @@ import torch
 
 from depth_service.model import DepthNet, resize_disparity, rgb_to_input
 from protocol.camera import depth_to_ranges, middle_rows
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 
 
 class PseudoLaser:
@@ -36,7 +36,7 @@ class PseudoLaser:
         range_min, range_max: clip limits in metres (the laser's).
         band: rows around the middle row; the minimum range over them is taken.
         columns_per_beam: columns across each beam's sector; the minimum is taken
-            (``env.camera_columns_per_beam``, :func:`protocol.camera.sector_columns`).
+            (``camera.columns_per_beam``, :func:`protocol.camera.sector_columns`).
         device: torch device of the forward pass.
     """
 
@@ -59,9 +59,9 @@ class PseudoLaser:
     def from_config(cls, model: DepthNet, cfg: RunConfig) -> PseudoLaser:
         """The pseudo-laser a run's config describes: its camera (``[env]``) and its
         depth row band and device (``[depth]``)."""
-        e, d = cfg.env, cfg.depth
-        return cls(model, e.camera_hfov_deg, e.n_beams, e.range_min_m, e.range_max_m,
-                   band=d.row_band, device=d.device, columns_per_beam=e.camera_columns_per_beam)
+        e, d = cfg, cfg.depth
+        return cls(model, e.camera.hfov_deg, e.env.n_beams, e.laser.range_min_m, e.laser.range_max_m,
+                   band=d.row_band, device=d.device, columns_per_beam=e.camera.columns_per_beam)
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         """uint8 frames (B, H, W, 3) or one (H, W, 3) -> float32 ranges (B, n) or (n,)."""

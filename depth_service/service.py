@@ -5,7 +5,7 @@ It serves the queryable ``zenav/<run>/depth/infer`` (query ``depth_request``, re
 
 1. intake, on the Zenoh thread that receives the query: decode and validate. A payload
    that is not a ``depth_request`` gets a Zenoh error reply; a request whose frame is not
-   this run's camera size (``env.camera_width`` x ``env.camera_height``) gets a
+   this run's camera size (``camera.width`` x ``camera.height``) gets a
    ``depth_reply`` with ``error`` set. Both are counted per reason and logged now and
    then. A valid request joins the pending list *with its Query object*. The intake
    never waits for the model: while a forward pass runs (torch releases the GIL) the
@@ -22,8 +22,7 @@ It serves the queryable ``zenav/<run>/depth/infer`` (query ``depth_request``, re
    that deadline, nor for an actor predicted later (one that steps its simulation for
    longer), nor again for one a batch already waited for in vain (an episode reset, a
    stall, a dead actor) until it sends. A batch holds at most ``depth.max_batch``
-   frames. The worker sleeps while it waits, unless given a spin window (``spin_s``,
-   off by default: see :class:`DepthService`).
+   frames. The worker sleeps while it waits.
 3. one forward pass (:class:`~depth_service.pseudo_laser.PseudoLaser`, in
    ``torch.inference_mode``, on ``depth.device``) for the whole batch (frames copied
    into one reused input buffer); each query gets its own ranges and disparity row,
@@ -40,7 +39,6 @@ token ``alive/depth/<ident>``.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import threading
 import time
@@ -54,7 +52,7 @@ import zenoh
 
 from depth_service.model import DepthNet
 from depth_service.pseudo_laser import PseudoLaser
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (
     DepthReply,
@@ -63,7 +61,7 @@ from protocol.messages import (
     ProtocolError,
     decode_depth_request,
 )
-from protocol.session import declare_alive, metrics_publisher, role_stop_event
+from deploy.runtime.session import declare_alive, metrics_publisher, role_stop_event
 
 log = logging.getLogger("zenav.depth")
 
@@ -71,7 +69,6 @@ METRICS_PERIOD_S = 1.0
 ACTIVE_WINDOW_S = 2.0  # metrics: an actor that sent a frame this recently is active
 FORGET_S = 60.0  # an actor silent this long is forgotten (its turnaround too)
 POLL_S = 0.1  # worker wake-up when idle (metrics, stop)
-SPIN_S = 0.0  # default spin window of DepthService (off: see its ``spin_s``)
 TURNAROUND_SAMPLES = 8  # an actor's turnaround estimate: low quartile of its latest samples
 
 
@@ -101,16 +98,6 @@ class _Asker:
         self.last_seen, self.replied_at, self.missed = now, None, False
 
 
-_PAUSE_BYTES = bytes(16 * 1024)
-
-
-def _pause() -> None:
-    """About 15 us of work with the GIL released (hashlib lets it go for large inputs):
-    the step of the worker's spin, which leaves the GIL and the lock to the Zenoh thread
-    that queues the frames meanwhile."""
-    hashlib.sha1(_PAUSE_BYTES)
-
-
 def _bucket(size: int) -> str:
     """Histogram bucket of a batch size: 1, 2, 3-4, 5-8, 9-16, ..."""
     hi = 1 << (size - 1).bit_length()
@@ -128,7 +115,6 @@ class ServiceStats:
     reject_reasons: Counter = field(default_factory=Counter)
     batch_sizes: Counter = field(default_factory=Counter)  # size -> batches
     model_s: float = 0.0  # forward passes, in all
-    spin_s: float = 0.0  # the worker's waits without sleeping, in all
     wait_ms: list[float] = field(default_factory=list)  # this period, per frame
     fill_ms: list[float] = field(default_factory=list)  # this period, per batch
     model_ms: list[float] = field(default_factory=list)  # this period, per batch
@@ -143,32 +129,21 @@ class DepthService:
         session: an open Zenoh session (closed by the caller, after :meth:`close`).
         model: the depth network; moved to ``depth.device`` and set to eval mode.
         ident: the liveliness id (``alive/depth/<ident>``).
-        spin_s: once the model is free, wait up to this long for frames predicted within
-            it without sleeping (short GIL-free pauses), then sleep as usual. Off (0) by
-            default: it spends a core to save the wake-up. On the shared 2-core
-            development host a forward pass that follows even a 0.2 ms sleep ran ~2x
-            slower (5.5 -> 10-13 ms for one 128 x 96 frame) than one that follows a busy
-            wait, and in one interleaved A/B the service's passes ran 6.6 / 10.0 / 16.7 ms
-            (1 / 2 / 4 actors) with 5 ms of spin against 10.6 / 15.7 / 20.7 ms without;
-            but whole benchmark runs there showed no reliable gain (the spinning core is
-            the one the actors and Zenoh need), and on a training host the actors need
-            every core. For a host with cores to spare.
     """
 
     def __init__(self, cfg: RunConfig, session: zenoh.Session, model: DepthNet,
-                 ident: int = 0, spin_s: float = SPIN_S) -> None:
-        d, e = cfg.depth, cfg.env
+                 ident: int = 0) -> None:
+        d, e = cfg.depth, cfg
         if d.device == "cuda" and not torch.cuda.is_available():
             raise RuntimeError("depth.device = 'cuda', but torch sees no CUDA device; "
                                "use depth.device = 'cpu'")
         self.cfg, self.session = cfg, session
         self.keys = Keys(cfg.run.name)
-        self.frame_shape = (e.camera_height, e.camera_width, 3)
+        self.frame_shape = (e.camera.height, e.camera.width, 3)
         self.max_batch, self.max_wait_s = d.max_batch, d.max_wait_ms / 1000.0
         self.laser = PseudoLaser.from_config(model, cfg)
         self.laser(np.zeros(self.frame_shape, np.uint8))  # warm-up: first query pays nothing
         self._threads = torch.get_num_threads()  # the process's setting (depth.threads)
-        self.spin_s = float(spin_s)
         self._inputs = np.zeros((0, *self.frame_shape), np.uint8)  # reused batch buffer
         self.stats = ServiceStats()
         # one lock for the stats, the pending frames and the askers; the condition wakes
@@ -182,7 +157,6 @@ class DepthService:
         self._period_start = time.monotonic()
         self._frames_at_period = 0
         self._model_s_at_period = 0.0
-        self._spin_s_at_period = 0.0
         self._metrics = metrics_publisher(session, self.keys, "depth")
         self._worker = threading.Thread(target=self._serve, name="depth-batcher", daemon=True)
         self._worker.start()
@@ -211,7 +185,7 @@ class DepthService:
         if rgb.shape != self.frame_shape:
             h, w, _ = self.frame_shape
             problem = (f"frame {rgb.shape[1]}x{rgb.shape[0]} (W x H) is not this run's camera "
-                       f"size {w}x{h} (env.camera_width x env.camera_height)")
+                       f"size {w}x{h} (camera.width x camera.height)")
             self._reject("bad_frame", f"actor {request.actor_id} frame {request.frame_id}: "
                          f"{problem}")
             self._finish(query, DepthReply.failure(request.actor_id, request.frame_id, problem))
@@ -257,27 +231,9 @@ class DepthService:
         return [a for a in self._askers.values() if a.replied_at is not None
                 and not a.missed and a.replied_at + a.turnaround_s <= deadline]
 
-    def _spin(self, until: float, want: int) -> None:
-        """Wait without sleeping until ``want`` frames are pending or ``until``: short
-        pauses with the lock and the GIL released (the Zenoh thread takes both to queue a
-        frame), the core kept. Called with the lock held."""
-        t0 = time.monotonic()
-        while len(self._pending) < want and not self._stop.is_set():
-            if time.monotonic() >= until:
-                break
-            self._lock.release()
-            try:
-                _pause()
-            finally:
-                self._lock.acquire()
-        self.stats.spin_s += time.monotonic() - t0
-
     def _next_batch(self) -> tuple[list[_Pending], float]:
         """The next batch (empty after an idle ``POLL_S`` or on stop) and when it opened."""
-        spin_until = time.monotonic() + self.spin_s  # from when the model is free
         with self._ready:
-            if not self._pending and self.spin_s > 0 and self._coming(spin_until):
-                self._spin(spin_until, 1)
             if not self._pending:
                 self._wake_at = 1
                 self._ready.wait(POLL_S)
@@ -297,12 +253,8 @@ class DepthService:
                     for a in coming:
                         a.missed = True
                     break
-                if now < spin_until and any(a.replied_at + a.turnaround_s <= spin_until
-                                            for a in coming):
-                    self._spin(min(spin_until, deadline), want)
-                else:
-                    self._wake_at = want
-                    self._ready.wait(deadline - now)
+                self._wake_at = want
+                self._ready.wait(deadline - now)
                 now = time.monotonic()
             self._wake_at = 1
             batch = self._pending[:self.max_batch]
@@ -402,7 +354,6 @@ class DepthService:
                 "batch_fill_ms_mean": mean(s.fill_ms), "batch_fill_ms_p95": p95(s.fill_ms),
                 "model_ms_mean": mean(s.model_ms), "model_ms_p95": p95(s.model_ms),
                 "model_busy_frac": min((s.model_s - self._model_s_at_period) / elapsed, 1.0),
-                "spin_frac": min((s.spin_s - self._spin_s_at_period) / elapsed, 1.0),
                 "rejected": s.rejected, "queue_depth": len(self._pending),
                 "actors_active": sum(now - a.last_seen <= ACTIVE_WINDOW_S
                                      for a in self._askers.values()),
@@ -419,7 +370,7 @@ class DepthService:
             s.fill_ms.clear()
             s.model_ms.clear()
             self._period_start, self._frames_at_period = now, s.frames
-            self._model_s_at_period, self._spin_s_at_period = s.model_s, s.spin_s
+            self._model_s_at_period = s.model_s
         return values
 
     def publish_metrics(self) -> None:
@@ -462,8 +413,8 @@ def run_depth_service(config_toml: str, handle_sigint: bool = False) -> None:
     in order); ``zenav depth`` alone passes ``handle_sigint=True``.
     """
     from depth_service.monodepth2_io import load_configured_model
-    from protocol.config import config_from_toml
-    from protocol.session import open_session
+    from deploy.runtime.config import config_from_toml
+    from deploy.runtime.session import open_session
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)

@@ -2,7 +2,7 @@
 
 The core is usable alone: build an agent with :func:`learner.make_agent`, feed it
 minibatches from :class:`learner.replay.ReplayBuffer`, export its actor with
-``agent.export_policy()``. ``learner.train_local`` runs env + learner in one process.
+``agent.export_policy()``. ``deploy.train_local`` runs env + learner in one process.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from learner.agent import Agent
-    from protocol.config import RunConfig
+    from deploy.runtime.config import RunConfig
 
 
 def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | None = None) -> Agent:

@@ -29,7 +29,7 @@ import torch
 
 from learner.agent import Agent
 from learner.replay import ReplayBuffer, ReplayError
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.policy import ExportedPolicy
 
 FORMAT = "zenav-checkpoint/1"
@@ -221,7 +221,7 @@ def policy_from_checkpoint(path: str | Path) -> tuple[ExportedPolicy, RunConfig]
     would at that point (``ExportedPolicy``, version = its update count), and the run
     configuration it was trained with. Evaluates intermediate checkpoints of a run."""
     from learner import make_agent
-    from protocol.config import ConfigError, apply_table
+    from deploy.runtime.config import ConfigError, apply_table
 
     path = Path(path)
     state = _read(path, "cpu")

@@ -22,7 +22,7 @@ import torch
 from learner.agent import Agent
 from learner.networks import DeterministicActor, EnsembleCritic
 from learner.optim import FusedAdam
-from protocol.config import DDPGSection
+from deploy.runtime.config import DDPGSection
 from protocol.policy import ActionNoise, ExportedPolicy
 
 

@@ -42,6 +42,7 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -59,10 +60,10 @@ from learner.checkpoint import (
 )
 from learner.ingest import Ingest
 from learner.replay import ReplayBuffer, ReplayError
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import NO_POLICY, Metrics, PolicyWeights
-from protocol.session import (
+from protocol.messages import NO_POLICY, Metrics, PolicyWeights, TransitionBatch
+from deploy.runtime.session import (
     RECEIPTS_COMPONENT,
     ROUTER_WAIT_S,
     AliveWatcher,
@@ -72,6 +73,9 @@ from protocol.session import (
     weights_publisher,
 )
 from protocol.spaces import ACT_DIM, obs_dim
+
+TransitionSource = Callable[[str], Iterable[TransitionBatch]]
+"""Reads the transition batches recorded in a log file (``learner.warm_start``)."""
 
 log = logging.getLogger("zenav.learner")
 
@@ -390,10 +394,14 @@ class Learner:
                 thing.undeclare()
 
 
-def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False) -> None:
-    """Spawn target: run the learner until SIGTERM (and Ctrl-C when standalone)."""
-    from protocol.config import config_from_toml
-    from protocol.session import open_session, role_stop_event
+def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False,
+                load_transitions: TransitionSource | None = None) -> None:
+    """Spawn target: run the learner until SIGTERM (and Ctrl-C when standalone).
+
+    ``load_transitions(path)`` reads ``learner.warm_start``'s recorded batches (the
+    launcher passes the recorder's reader: the learner itself reads no log format)."""
+    from deploy.runtime.config import config_from_toml
+    from deploy.runtime.session import open_session, role_stop_event
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
@@ -404,7 +412,9 @@ def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False) -> 
     try:
         learner = Learner(cfg, session, run_dir)
         if cfg.learner.warm_start:
-            warm_start(learner, cfg.learner.warm_start)
+            if load_transitions is None:
+                raise ValueError("learner.warm_start is set but no transitions loader was given")
+            warm_start(learner, load_transitions(cfg.learner.warm_start))
         final = learner.run(stop)
         log.info("learner stopped: %d updates, %d transitions received, %d rejected",
                  final["updates"], final["transitions_received"], final["transitions_rejected"])
@@ -414,19 +424,17 @@ def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False) -> 
         session.close()
 
 
-def warm_start(learner: Learner, path: str) -> int:
-    """Fill the replay buffer from the transitions recorded in an MCAP file."""
-    from protocol.mcap_log.reader import load_transitions
-
+def warm_start(learner: Learner, batches: Iterable[TransitionBatch]) -> int:
+    """Fill the replay buffer from recorded transition batches (e.g. of an MCAP log)."""
     added = 0
-    for batch in load_transitions(path):
+    for batch in batches:
         try:
             added += learner.buffer.add_batch(batch.obs, batch.action, batch.reward,
                                               batch.next_obs, batch.terminated,
                                               batch.actor_id, batch.policy_version)
         except ReplayError as exc:
             learner.ingest.reject(batch.actor_id, "invalid_values", str(exc))
-    log.info("warm start: %d transitions from %s", added, path)
+    log.info("warm start: %d transitions", added)
     return added
 
 

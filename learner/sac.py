@@ -25,7 +25,7 @@ import torch
 from learner.agent import Agent
 from learner.networks import EnsembleCritic, SquashedGaussianActor
 from learner.optim import FusedAdam
-from protocol.config import SACSection
+from deploy.runtime.config import SACSection
 from protocol.policy import ExportedPolicy
 
 

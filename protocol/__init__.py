@@ -1,9 +1,6 @@
-"""zenav's contract between processes: run configuration, messages and their codec,
-key expressions, Zenoh session configuration, MCAP record / replay.
+"""zenav's contract between processes: messages and their codec, key expressions, the
+exported-policy format, observation / action spaces and the camera geometry they share.
+The message spec is ``MESSAGES.md``.
 
-Depends on no other zenav package.
+Imports no Zenoh, MCAP or plotting code and no other zenav package.
 """
-
-from protocol.config import ConfigError, RunConfig, load_config
-
-__all__ = ["ConfigError", "RunConfig", "load_config"]

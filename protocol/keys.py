@@ -23,7 +23,7 @@ ROOT = "zenav"
 _NAME_RE = re.compile(NAME_PATTERN)
 
 KINDS = ("transitions", "weights", "weights_latest", "depth_infer", "episodes",
-         "metrics", "alive")
+         "camera", "metrics", "alive")
 """What :meth:`Keys.parse` can return as ``kind``."""
 
 
@@ -89,6 +89,11 @@ class Keys:
     def episodes_all(self) -> str:
         return f"{self.prefix}/episodes/*"
 
+    def camera(self, actor_id: int) -> str:
+        """Where actor ``actor_id`` puts sampled camera frames (DepthRequest) for the
+        recorder; no other role reads them."""
+        return f"{self.prefix}/camera/{_actor(actor_id)}"
+
     def metrics(self, component: str) -> str:
         """Where ``component`` (``learner``, ``depth``, ``actor-3``) puts its Metrics."""
         return f"{self.prefix}/metrics/{check_name('metrics component', component)}"
@@ -117,7 +122,7 @@ class Keys:
     def parse(self, key: str) -> tuple[str, int | str | tuple[str, int | str] | None]:
         """``(kind, id)`` of a concrete key of this run; ``kind`` is one of :data:`KINDS`.
 
-        ``id`` is the actor id (int) for transitions / episodes, the component (str) for
+        ``id`` is the actor id (int) for transitions / episodes / camera, the component (str) for
         metrics, ``(role, id)`` for alive (id an int when it is all digits), None for
         the singletons. Anything else raises ProtocolError (a ValueError).
         """
@@ -133,7 +138,7 @@ class Keys:
                 return "weights_latest", None
             case ["depth", "infer"]:
                 return "depth_infer", None
-            case ["transitions" | "episodes" as kind, ident] if _is_id(ident):
+            case ["transitions" | "episodes" | "camera" as kind, ident] if _is_id(ident):
                 return kind, int(ident)
             case ["metrics", component] if _NAME_RE.fullmatch(component):
                 return "metrics", component

@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from protocol.session import free_tcp_endpoint, start_router
+from deploy.runtime.session import free_tcp_endpoint, start_router
 
 
 def _serve_router() -> Iterator[str]:

@@ -12,7 +12,7 @@ from learner import make_agent
 from learner.checkpoint import (CheckpointError, checkpoint_path, latest_checkpoint,
                                 load_checkpoint, prune_checkpoints, save_checkpoint)
 from learner.replay import ReplayBuffer
-from protocol.config import load_config
+from deploy.runtime.config import load_config
 
 OBS, ACT = 6, 2
 

@@ -4,14 +4,14 @@ from pathlib import Path
 
 import pytest
 
-from protocol.config import ConfigError, RunConfig, load_config, parse_override
+from deploy.runtime.config import ConfigError, RunConfig, load_config, parse_override
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_defaults_are_the_papers():
     cfg = RunConfig()
-    assert (cfg.env.r_arrive, cfg.env.r_collision, cfg.env.c_r) == (150.0, -200.0, 500.0)
+    assert (cfg.reward.r_arrive, cfg.reward.r_collision, cfg.reward.c_r) == (150.0, -200.0, 500.0)
     assert cfg.env.n_beams == 10
     assert cfg.learner.replay_capacity == 100_000 and cfg.learner.batch_size == 128
     assert cfg.sac.lr_actor == cfg.sac.lr_critic == 1e-4
@@ -47,7 +47,7 @@ def test_parse_override(text, expected):
     ("env.obs=lidar", "env.obs"),
     ("env.n_beams=2.5", "expected int"),
     ("learner.save_replay=1", "expected bool"),
-    ("env.v_max=nan", "finite"),
+    ("robot.v_max=nan", "finite"),
     ("sac.hidden=[64, -1]", "sac.hidden[1]"),
     ("countonly", "section.key=value"),
 ])
@@ -71,6 +71,27 @@ def test_file_errors_name_the_file(tmp_path):
 
 
 def test_int_accepted_for_float_and_cross_checks():
-    assert load_config(None, ["env.v_max=1"]).env.v_max == 1.0
+    assert load_config(None, ["robot.v_max=1"]).robot.v_max == 1.0
     with pytest.raises(ConfigError, match="range_min_m"):
-        load_config(None, ["env.range_min_m=5.0"])
+        load_config(None, ["laser.range_min_m=5.0"])
+
+
+@pytest.mark.parametrize("old, new", [("env.fov_deg", "laser.fov_deg"),
+                                      ("env.camera_width", "camera.width"),
+                                      ("env.c_r", "reward.c_r"),
+                                      ("env.random_layouts", "randomisation.random_layouts")])
+def test_an_old_key_name_names_the_new_one(old, new, tmp_path):
+    with pytest.raises(ConfigError, match=f"{old}: renamed to {new}"):
+        load_config(None, [f"{old}=1"])
+    section, key = old.split(".")
+    p = tmp_path / "old.toml"
+    p.write_text(f"[{section}]\n{key} = 1\n")
+    with pytest.raises(ConfigError, match=f"{p}: {old}: renamed to {new}"):
+        load_config(p)
+
+
+@pytest.mark.parametrize("key", ["env.c_near", "env.bumper_margin_m", "env.narrow_gaps",
+                                 "env.camera_clear_min_m"])
+def test_a_removed_key_says_it_was_removed(key):
+    with pytest.raises(ConfigError, match=f"{key}: not adopted by any shipped policy"):
+        load_config(None, [f"{key}=0.1"])

@@ -12,7 +12,7 @@ from actors.dataset import (EVAL_WORLDS, NEAR_CLEARANCE_M, dataset_meta, load_da
 from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
 from actors.sim import NavWorld
 from protocol.camera import depth_to_ranges
-from protocol.config import RunConfig, load_config
+from deploy.runtime.config import RunConfig, load_config
 
 CFG = RunConfig()
 
@@ -23,16 +23,16 @@ def data() -> dict[str, np.ndarray]:
 
 
 def test_arrays_have_the_documented_shapes(data):
-    e = CFG.env
-    n, h, w = 24, e.camera_height, e.camera_width
+    e = CFG
+    n, h, w = 24, e.camera.height, e.camera.width
     assert data["rgb"].shape == (n, h, w, 3) and data["rgb"].dtype == np.uint8
     assert data["depth"].shape == (n, h, w) and data["depth"].dtype == np.float32
-    assert data["laser"].shape == (n, e.n_beams) and data["laser"].dtype == np.float32
+    assert data["laser"].shape == (n, e.env.n_beams) and data["laser"].dtype == np.float32
     assert data["pose"].shape == (n, 3) and data["world"].shape == (n,)
     assert list(data["world_names"]) == ["env2", "eval1"]
     assert np.bincount(data["world"]).tolist() == [12, 12]
     assert dataset_meta(data)["camera_width"] == w
-    assert ((data["laser"] >= e.range_min_m) & (data["laser"] <= e.range_max_m)).all()
+    assert ((data["laser"] >= e.laser.range_min_m) & (data["laser"] <= e.laser.range_max_m)).all()
     assert data["rgb"].std(axis=(1, 2, 3)).min() > 1.0  # real pictures, not blank
 
 
@@ -43,7 +43,7 @@ def test_poses_are_collision_free_and_the_truth_matches_the_simulator(data):
         assert (scn.clearance(poses[:, :2]) >= START_CLEARANCE_M - 1e-6).all()
         hx, hy = scn.half_extent
         assert (np.abs(poses[:, 0]) <= hx).all() and (np.abs(poses[:, 1]) <= hy).all()
-    e = CFG.env
+    e = CFG
     i = int(np.flatnonzero(data["world"] == 1)[3])
     with NavWorld(load_scenario("eval1"), e) as world:
         x, y, yaw = (float(v) for v in data["pose"][i])
@@ -52,9 +52,9 @@ def test_poses_are_collision_free_and_the_truth_matches_the_simulator(data):
     finite = np.isfinite(data["depth"][i])
     assert data["depth"][i][finite] == pytest.approx(depth[finite], abs=1e-5)
     # the middle row always hits a wall or an obstacle inside the closed worlds
-    assert np.isfinite(data["depth"][:, e.camera_height // 2]).all()
-    oracle = depth_to_ranges(data["depth"], e.n_beams, e.camera_hfov_deg, e.range_min_m,
-                             e.range_max_m)
+    assert np.isfinite(data["depth"][:, e.camera.height // 2]).all()
+    oracle = depth_to_ranges(data["depth"], e.env.n_beams, e.camera.hfov_deg, e.laser.range_min_m,
+                             e.laser.range_max_m)
     assert np.median(np.abs(oracle - data["laser"]) / data["laser"]) < 0.02
 
 
@@ -88,7 +88,7 @@ def test_near_poses_face_a_close_surface():
     c = scn.clearance(poses[:, :2])
     assert (c >= START_CLEARANCE_M).all()
     assert (c[:100] <= NEAR_CLEARANCE_M).all()
-    with NavWorld(scn, CFG.env) as world:
+    with NavWorld(scn, CFG) as world:
         ahead = np.array([world.camera_beam_ranges(*p)[4:6].mean() for p in poses[:20]])
     assert np.median(ahead) < 1.5  # looking at the surface it stands by
 
@@ -113,7 +113,7 @@ def test_save_and_load_round_trip(data, tmp_path):
     back = load_dataset(path, CFG)
     for key, value in data.items():
         assert np.array_equal(back[key], value), key
-    other = load_config(None, ["env.camera_width=160"])
+    other = load_config(None, ["camera.width=160"])
     with pytest.raises(ValueError, match="camera_width"):
         load_dataset(path, other)
     with pytest.raises(FileNotFoundError):

@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from learner.ddpg import DDPG
 from learner_reference import hand_batch, make_critic_constant, mlp_leaves, ref_mlp
-from protocol.config import DDPGSection
+from deploy.runtime.config import DDPGSection
 from protocol.policy import ActionNoise
 
 OBS, ACT, B = 5, 2, 8

@@ -29,7 +29,7 @@ from depth_service.monodepth2_io import SHIPPED_WEIGHTS, load_configured_model
 from depth_service.service import DepthService, run_depth_service
 from depth_service.train import evaluate_depth
 from protocol.camera import depth_to_ranges
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (
     DepthReply,
@@ -39,7 +39,7 @@ from protocol.messages import (
     decode_depth_request,
     decode_metrics,
 )
-from protocol.session import AliveWatcher, open_session, query_one, wait_for
+from deploy.runtime.session import AliveWatcher, open_session, query_one, wait_for
 
 torch.set_num_threads(1)
 RUN = "depthtest"
@@ -67,9 +67,9 @@ class FrameDepth(torch.nn.Module):
 
 def expected_ranges(value: int, cfg: RunConfig) -> np.ndarray:
     """What FrameDepth + the pseudo-laser give for a frame filled with ``value``."""
-    e = cfg.env
+    e = cfg
     z = np.full((H, W), 0.5 + 2.5 * value / 255.0, np.float32)
-    return depth_to_ranges(z, e.n_beams, e.camera_hfov_deg, e.range_min_m, e.range_max_m)
+    return depth_to_ranges(z, e.env.n_beams, e.camera.hfov_deg, e.laser.range_min_m, e.laser.range_max_m)
 
 
 def frame(value: int) -> np.ndarray:
@@ -155,7 +155,7 @@ def test_bad_frames_are_rejected_counted_and_the_service_goes_on(served):
     small = decode_depth_reply(query_one(asker, KEYS.depth_infer,
                                          DepthRequest(2, 5, np.zeros((48, 64, 3), np.uint8)).encode()))
     assert (small.actor_id, small.frame_id, small.ranges.size) == (2, 5, 0)
-    assert "64x48" in small.error and "env.camera_width" in small.error
+    assert "64x48" in small.error and "camera.width" in small.error
     with pytest.raises(RuntimeError, match="not a valid depth_request"):
         query_one(asker, KEYS.depth_infer, b"\xc1 not msgpack")
     with pytest.raises(RuntimeError, match="not a valid depth_request"):
@@ -225,14 +225,12 @@ def test_no_wait_for_an_actor_that_went_quiet_or_is_slow(router, sessions):
         service.close()
 
 
-@pytest.mark.parametrize("spin_s", [0.0, 0.05])
-def test_actors_in_step_share_batches(router, sessions, spin_s):
+def test_actors_in_step_share_batches(router, sessions):
     """Two actors that ask back to back: the batch waits for the second one (expected
-    within max_wait_ms), so nearly every forward pass holds both frames; the same when
-    the worker waits by spinning instead of sleeping."""
+    within max_wait_ms), so nearly every forward pass holds both frames."""
     cfg = make_config(router, max_batch=8, max_wait_ms=50.0, timeout_s=5.0)
     model = FrameDepth()
-    service = DepthService(cfg, sessions[0], model, spin_s=spin_s)
+    service = DepthService(cfg, sessions[0], model)
     start = threading.Barrier(2)
     errors: list[BaseException] = []
 
@@ -257,8 +255,6 @@ def test_actors_in_step_share_batches(router, sessions, spin_s):
         assert not errors
         assert service.stats.frames == 60
         assert model.batches.count(2) >= 20, model.batches
-        assert (service.stats.spin_s > 0) == (spin_s > 0)
-        assert "spin_frac" in service.metrics()
     finally:
         service.close()
 
@@ -414,9 +410,9 @@ def test_shipped_model_beats_a_fixed_threshold_on_unseen_worlds():
     assert model.variant == "small" and SHIPPED_WEIGHTS.stat().st_size <= 10e6
     data = render_depth_dataset(["eval1", "eval2"], 40, cfg, seed=12345, randomise=False,
                                 progress=False)
-    e = cfg.env
-    result = evaluate_depth(model, data["rgb"], data["depth"], e.camera_hfov_deg, e.n_beams,
-                            e.range_min_m, e.range_max_m, true_ranges=data["laser"])
+    e = cfg
+    result = evaluate_depth(model, data["rgb"], data["depth"], e.camera.hfov_deg, e.env.n_beams,
+                            e.laser.range_min_m, e.laser.range_max_m, true_ranges=data["laser"])
     # shipped model here: mae 0.14 m, abs rel 0.096, image abs rel 0.052, a1 0.956 (the
     # 600-step pilot: 0.32 m / 0.25; random weights: > 1 m)
     assert result["laser"]["mae_m"] < 0.20

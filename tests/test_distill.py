@@ -1,4 +1,4 @@
-"""DAgger distillation (``learner.distill``, ``zenav distill``): the teacher's labels are
+"""DAgger distillation (``deploy.distill``, ``zenav distill``): the teacher's labels are
 the laser policy's actions on the laser at the student's pose, a refit moves the student
 onto them, and a short run writes a policy ``zenav eval`` can drive."""
 
@@ -14,8 +14,8 @@ import pytest
 
 from actors.env import NavEnv
 from actors.evaluate import resolve_policy, shipped_policies
-from learner.distill import DistillSettings, distill, fit, teacher_observation
-from protocol.config import RunConfig
+from deploy.distill import DistillSettings, distill, fit, teacher_observation
+from deploy.runtime.config import RunConfig
 from protocol.policy import ExportedPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +31,7 @@ def shipped(name: str) -> ExportedPolicy:
 
 def camera_config(**env) -> RunConfig:
     cfg = RunConfig()
-    cfg.env.obs, cfg.env.depth_backend, cfg.env.laser_rays_per_beam = "camera", "raycast", 5
+    cfg.env.obs, cfg.camera.depth_backend, cfg.laser.rays_per_beam = "camera", "raycast", 5
     for key, value in env.items():
         setattr(cfg.env, key, value)
     return cfg
@@ -128,7 +128,7 @@ def test_zenav_distill_writes_a_policy_that_zenav_eval_drives(tmp_path):
          "--world", "eval1", "--runs", "1", "--depth", "raycast", "--json", str(report)],
         capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert "env.camera_memory_s = 4.0" in proc.stdout
+    assert "camera.memory_s = 4.0" in proc.stdout
     assert json.loads(report.read_text())["obs"] == "camera"
     # the rounds are candidates for bench/select_checkpoint.py, which exports the best
     best = tmp_path / "best.npz"

@@ -14,7 +14,7 @@ import actors  # noqa: F401  (registers zenav/Nav-v0)
 from actors.env import GOAL_DISTANCE_SCALE_M, NavEnv
 from actors.robot import BODY_HALF_WIDTH_M, BODY_X_M, body_outline
 from actors.scenario import cell_of, free_grid
-from protocol.config import ConfigError, load_config
+from deploy.runtime.config import ConfigError, load_config
 
 FORWARD, STOP = np.array([1.0, 0.0], np.float32), np.array([-1.0, 0.0], np.float32)
 
@@ -52,7 +52,7 @@ def test_spaces_and_observation_layout(env1):
 
 
 def test_action_maps_linearly_to_speeds():
-    env = NavEnv("env1", v_min=0.0, v_max=0.2, w_max=1.0)
+    env = NavEnv("env1", settings={"robot.v_min": 0.0, "robot.v_max": 0.2, "robot.w_max": 1.0})
     try:
         env.reset(seed=0, options={"goal": (3.0, 0.0)})
         for _ in range(20):
@@ -113,28 +113,6 @@ def test_collision_pays_r_collision_and_terminates(env1):
     assert terminated and not truncated
 
 
-def test_near_penalty_grows_as_the_nearest_range_shrinks():
-    """env.c_near (off by default, as in the paper): under near_m from what the sensor
-    sees, each step costs c_near * (near_m - nearest) / near_m on top of the progress."""
-    env = NavEnv("env1", c_near=5.0, near_m=0.3)
-    try:
-        env.reset(seed=0, options={"goal": (-3.0, 0.0)})
-        nearest = []
-        for gap in (0.40, 0.30, 0.25, 0.20, 0.15):  # robot front to the east wall, m
-            env.teleport(4.0 - BODY_X_M[1] - gap, 0.0, 0.0)
-            d_prev = env._dist
-            _, reward, terminated, _, info = env.step(STOP)  # stand still
-            near = float(info["ranges_m"].min())
-            progress = 500.0 * (d_prev - info["goal_distance"])
-            assert reward == pytest.approx(progress - 5.0 * max(0.0, 0.3 - near) / 0.3,
-                                           abs=1e-6)
-            assert not terminated and info["event"] == "none"
-            nearest.append(near)
-        assert nearest[0] > 0.3 > nearest[-1]
-    finally:
-        env.close()
-
-
 def test_body_outline_measures_the_gap_from_the_body_to_a_wall(env1):
     """robot.body_outline: its points lie on the footprint's rectangle, and with
     Scenario.clearance they give the gap from the body to what it faces, whatever the yaw."""
@@ -151,39 +129,8 @@ def test_body_outline_measures_the_gap_from_the_body_to_a_wall(env1):
             assert c.min() == pytest.approx(gap, abs=1e-6)
 
 
-def test_virtual_bumper_ends_training_steps_near_an_obstacle():
-    """env.bumper_margin_m: in a training world a step that ends with the body nearer an
-    obstacle than the margin is a collision (r_collision, terminated); off by default,
-    and routes (evaluation) keep the real bumper only."""
-    env = NavEnv("env1", bumper_margin_m=0.05)
-    plain = NavEnv("env1")
-    try:
-        for e, expect in ((env, "collision"), (plain, "none")):
-            e.reset(seed=0, options={"goal": (-3.0, 0.0)})
-            e.teleport(4.0 - BODY_X_M[1] - 0.04, 0.0, 0.0)  # body 4 cm from the east wall
-            _, reward, terminated, _, info = e.step(STOP)
-            assert info["event"] == expect and terminated == (expect == "collision")
-            if expect == "collision":
-                assert reward == -200.0
-        env.reset(seed=0, options={"goal": (-3.0, 0.0)})
-        env.teleport(4.0 - BODY_X_M[1] - 0.08, 0.0, 0.0)  # 8 cm: outside the margin
-        assert env.step(STOP)[4]["event"] == "none"
-    finally:
-        env.close()
-        plain.close()
-    route = NavEnv("eval1", bumper_margin_m=0.05)
-    try:
-        route.reset(seed=0)
-        pose = (-2.6, -3.0 + BODY_HALF_WIDTH_M + 0.04, 0.0)  # 4 cm from eval1's south wall
-        assert route.scenario.clearance(body_outline(*pose)).min() == pytest.approx(0.04)
-        route.teleport(*pose)
-        assert route.step(STOP)[4]["event"] == "none"
-    finally:
-        route.close()
-
-
 def test_time_limit_truncates_with_timeout():
-    env = NavEnv("env1", max_episode_steps=5)
+    env = NavEnv("env1", settings={"env.max_episode_steps": 5})
     try:
         env.reset(seed=0)
         for k in range(5):
@@ -216,7 +163,7 @@ def test_training_goals_are_free_and_spread(env1):
 
 
 def test_start_jitter_stays_free_and_is_seeded():
-    env = NavEnv("env2", start_jitter_m=0.5)
+    env = NavEnv("env2", settings={"randomisation.start_jitter_m": 0.5})
     try:
         starts = [env.reset(seed=s)[1]["position"] for s in (1, 2, 1)]
         assert starts[0] == starts[2] != starts[1]
@@ -236,10 +183,13 @@ def rollout(env: NavEnv, seed: int, actions: np.ndarray) -> np.ndarray:
     return np.array(rows[1:])
 
 
+NOISY = {"laser.noise_std_m": 0.01, "randomisation.start_jitter_m": 0.2}
+
+
 def test_seeded_resets_reproduce_the_trajectory():
     actions = np.random.default_rng(0).uniform(-1, 1, (80, 2))
-    env = NavEnv("env2", laser_noise_std_m=0.01, start_jitter_m=0.2)
-    other = NavEnv("env2", laser_noise_std_m=0.01, start_jitter_m=0.2)
+    env = NavEnv("env2", settings=NOISY)
+    other = NavEnv("env2", settings=NOISY)
     try:
         first = rollout(env, 3, actions)
         rollout(env, 4, actions[::-1])  # something else in between
@@ -317,7 +267,7 @@ def test_evaluation_routes_are_drivable(name):
     env = NavEnv(name)
     try:
         _, info = env.reset(seed=0)
-        cfg, route = env.cfg, env.scenario.route
+        cfg, route = env.cfg.robot, env.scenario.route
         total, terminated = 0.0, False
         for i, dest in enumerate(route.destinations):
             path, k = grid_path(env.scenario, info["position"], dest), 0
@@ -337,9 +287,9 @@ def test_evaluation_routes_are_drivable(name):
         assert terminated and info["sim_time_s"] < route.time_limit_s
         # Each leg's progress is paid but for the last step into the 0.2 m circle, and the
         # next leg starts where the robot arrived, up to 0.2 m off the destination.
-        straight = (total - 6 * cfg.r_arrive) / cfg.c_r
+        straight = (total - 6 * env.cfg.reward.r_arrive) / env.cfg.reward.c_r
         length = env.scenario.route_length_m
-        assert abs(straight - length) < 6 * 2 * cfg.goal_tolerance_m
+        assert abs(straight - length) < 6 * 2 * env.cfg.env.goal_tolerance_m
         assert info["travelled_m"] > 1.1 * length  # the obstacles force detours
     finally:
         env.close()
@@ -363,18 +313,18 @@ def test_evaluation_time_limit_comes_from_the_route(eval1):
 
 def test_env_overrides_are_validated():
     with pytest.raises(ConfigError, match="env.no_such_key"):
-        NavEnv("env1", no_such_key=1)
+        NavEnv("env1", settings={"env.no_such_key": 1})
     with pytest.raises(ConfigError, match="env.max_episode_steps"):
-        NavEnv("env1", max_episode_steps="many")
+        NavEnv("env1", settings={"env.max_episode_steps": "many"})
     with pytest.raises(ConfigError, match="env.obs"):
         NavEnv("env1", obs="lidar")
     with pytest.raises(ConfigError, match="physics_dt_s"):
-        NavEnv("env1", physics_dt_s=0.03)  # does not divide the 0.1 s control period
+        NavEnv("env1", settings={"robot.physics_dt_s": 0.03})  # does not divide 0.1 s
 
 
 def test_config_object_and_overrides_combine():
     cfg = load_config(None, ["env.n_beams=6", "env.max_episode_steps=7"])
-    env = NavEnv("env1", config=cfg, max_episode_steps=3)
+    env = NavEnv("env1", config=cfg, settings={"env.max_episode_steps": 3})
     try:
         assert env.observation_space.shape == (10,) and env.max_steps == 3
         assert cfg.env.max_episode_steps == 7  # the caller's config is not modified
@@ -433,7 +383,7 @@ def test_camera_mode_rejects_a_bad_backend_answer():
 def test_service_backend_needs_the_actor_process():
     with pytest.raises(ConfigError, match="actor process"):
         NavEnv("env1", obs="camera", depth_backend="service")  # the [env] key's value
-    cfg = load_config(None, ["env.depth_backend=service"])
+    cfg = load_config(None, ["camera.depth_backend=service"])
     with pytest.raises(ConfigError, match="actor process"):
         NavEnv("env1", obs="camera", config=cfg)
 
@@ -473,7 +423,7 @@ def test_stable_baselines3_env_checker():
 
 
 def test_observations_stay_in_the_space_on_a_random_rollout():
-    env = NavEnv("env2", laser_noise_std_m=0.05)
+    env = NavEnv("env2", settings={"laser.noise_std_m": 0.05})
     try:
         env.reset(seed=1)
         rng = np.random.default_rng(1)

@@ -14,7 +14,7 @@ import pytest
 
 from actors.evaluate import resolve_policy, shipped_policies
 from protocol.policy import PolicyError
-from protocol.session import wait_for
+from deploy.runtime.session import wait_for
 
 
 def test_unknown_policy_names_the_shipped_ones():
@@ -68,7 +68,7 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     from deploy.commands.eval import load_policy
     from learner import make_agent
     from learner.checkpoint import checkpoint_path, save_checkpoint
-    from protocol.config import RunConfig
+    from deploy.runtime.config import RunConfig
     from protocol.spaces import ACT_DIM, obs_dim
 
     cfg = RunConfig()
@@ -116,7 +116,7 @@ def test_evaluation_uses_the_training_runs_sensor(tmp_path):
     ``sensor``; a key the user sets wins."""
     from actors.evaluate import apply_sensor, resolve_policy
     from deploy.commands.eval import load_policy
-    from protocol.config import RunConfig
+    from deploy.runtime.config import RunConfig
 
     trained = RunConfig()
     trained.env.laser_rays_per_beam = 5
@@ -125,7 +125,7 @@ def test_evaluation_uses_the_training_runs_sensor(tmp_path):
     _, _, env = load_policy(str(tmp_path))
     cfg = RunConfig()
     assert apply_sensor(cfg, env) == {"laser_rays_per_beam": 5}
-    assert cfg.env.laser_rays_per_beam == 5 and cfg.env.obs == "laser"
+    assert cfg.laser.rays_per_beam == 5 and cfg.env.obs == "laser"
     mine = RunConfig()
     mine.env.laser_rays_per_beam = 3
     assert apply_sensor(mine, env, keep={"laser_rays_per_beam"}) == {}
@@ -144,7 +144,7 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
 
     from learner import make_agent
     from learner.checkpoint import checkpoint_path, save_checkpoint
-    from protocol.config import RunConfig
+    from deploy.runtime.config import RunConfig
     from protocol.policy import ExportedPolicy
     from protocol.spaces import ACT_DIM, obs_dim
 

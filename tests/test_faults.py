@@ -27,7 +27,7 @@ from learner import make_agent
 from learner.replay import ReplayBuffer
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch, decode_weights
-from protocol.session import (free_tcp_endpoint, open_session, query_one,
+from deploy.runtime.session import (free_tcp_endpoint, open_session, query_one,
                               transitions_publisher, wait_matching)
 from protocol.spaces import ACT_DIM, obs_dim
 from test_faults_harness import Observer, Roles, fast_config
@@ -296,7 +296,7 @@ def depth_roles(roles: Roles, cfg) -> None:
 
 
 def test_depth_service_sigkill_camera_actors_wait_and_go_on(router, tmp_path, depth_weights):
-    cfg = fast_config("f-depth", [router], "env.obs=camera", "env.depth_backend=service",
+    cfg = fast_config("f-depth", [router], "env.obs=camera", "camera.depth_backend=service",
                       f"depth.weights={str(depth_weights)!r}", "depth.timeout_s=1.0")
     with Roles() as roles, Observer(cfg) as obs:
         depth_roles(roles, cfg)
@@ -327,8 +327,8 @@ def test_hostile_input_to_the_depth_service(router, depth_weights):
 
     cfg = fast_config("f-depth-hostile", [router], f"depth.weights={str(depth_weights)!r}")
     keys = Keys(cfg.run.name)
-    e = cfg.env
-    good = DepthRequest(1, 0, np.zeros((e.camera_height, e.camera_width, 3), np.uint8))
+    e = cfg
+    good = DepthRequest(1, 0, np.zeros((e.camera.height, e.camera.width, 3), np.uint8))
     with Roles() as roles, Observer(cfg) as obs:
         depth_roles(roles, cfg)
         obs.wait(lambda: obs.alive("depth") == [0], STARTUP_S, "the depth service")
@@ -350,7 +350,7 @@ def test_hostile_input_to_the_depth_service(router, depth_weights):
             msgpack.packb(dict(wire, rgb=dict(wire["rgb"], dtype="<f4")), use_bin_type=True),
             b"\x00" * (65 * 2 ** 20)]
         bad_frame = [DepthRequest(1, 1, np.zeros((4096, 4096, 3), np.uint8)).encode(),
-                     DepthRequest(1, 2, np.zeros((e.camera_height, 7, 3), np.uint8)).encode()]
+                     DepthRequest(1, 2, np.zeros((e.camera.height, 7, 3), np.uint8)).encode()]
         answers = [ask(p) for p in malformed] + [ask(p) for p in bad_frame]
         assert answers == ["error reply"] * len(malformed) + ["failure reply"] * 2
         # A flood of garbage queries: each is answered with an error, none crashes it.
@@ -415,8 +415,8 @@ def test_zenoh_shared_memory_is_off_unless_configured():
     16 MiB shared-memory pool per publisher, which the router and the subscribers keep
     mapped after the publisher is gone (~17 MB each per actor restart): zenav turns it
     off unless ``zenoh.shared_memory`` is set."""
-    from protocol.config import RunConfig
-    from protocol.session import zenoh_config
+    from deploy.runtime.config import RunConfig
+    from deploy.runtime.session import zenoh_config
 
     cfg = RunConfig()
     for role in ("router", "learner", "actor"):

@@ -18,10 +18,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from protocol.config import RunConfig, load_config
+from deploy.runtime.config import RunConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import ProtocolError, decode_metrics
-from protocol.session import AliveWatcher, open_session
+from deploy.runtime.session import AliveWatcher, open_session
 
 CTX = mp.get_context("spawn")
 
@@ -45,8 +45,8 @@ def fast_config(run: str, connect: list[str], *extra: str, mode: str = "client")
 def serve_router(listen: list[str], config_toml: str) -> None:
     """Spawn target: a Zenoh router until SIGTERM (a separate process, so it can be
     killed and restarted)."""
-    from protocol.config import config_from_toml
-    from protocol.session import start_router
+    from deploy.runtime.config import config_from_toml
+    from deploy.runtime.session import start_router
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -38,7 +38,7 @@ def test_reachable_excludes_a_closed_room():
 
 
 def test_env_plays_random_layouts_with_reachable_goals():
-    env = NavEnv("env2", random_layouts=1.0)
+    env = NavEnv("env2", settings={"randomisation.random_layouts": 1.0})
     try:
         names = set()
         for seed in range(4):
@@ -70,7 +70,7 @@ def test_random_layouts_off_and_in_evaluation_worlds():
             assert env.scenario.name == "env2"
     finally:
         env.close()
-    env = NavEnv("eval1", random_layouts=1.0)  # evaluation routes are never replaced
+    env = NavEnv("eval1", settings={"randomisation.random_layouts": 1.0})  # evaluation routes are never replaced
     try:
         env.reset(seed=0)
         assert env.scenario.name == "eval1"
@@ -117,29 +117,3 @@ def test_office_validation_routes_are_built_like_the_evaluation_offices():
             assert shortest_path_m(scn, a, b) <= 1.05 * OFFICE_DETOUR_MAX * straight
     with pytest.raises(ValueError, match="not a validation world"):
         validation_route(0, "eval1")
-
-
-def test_narrow_gap_desks_stand_near_an_outer_wall_and_are_off_by_default():
-    """``env.narrow_gaps``: desks NARROW_GAP_M from an outer wall; at 0 the layouts (and
-    the random stream) are exactly those of before."""
-    from actors.layouts import NARROW_GAP_M
-
-    a = [room_layout(np.random.default_rng(3)) for _ in range(3)]
-    b = [room_layout(np.random.default_rng(3), narrow_gaps=0.0) for _ in range(3)]
-    assert a == b
-    found = 0
-    rng = np.random.default_rng(4)
-    for _ in range(10):
-        seed = int(rng.integers(1 << 30))
-        plain = room_layout(np.random.default_rng(seed))
-        gaps = room_layout(np.random.default_rng(seed), narrow_gaps=1.0)
-        hx, hy = gaps.half_extent
-        extra = gaps.boxes[len(plain.boxes):]  # the same layout plus the desks
-        assert gaps.boxes[:len(plain.boxes)] == plain.boxes and len(extra) <= 2
-        for box in extra:
-            (cx, cy), (sx, sy) = box.center[:2], box.size[:2]
-            gap = min(hx - abs(cx) - sx / 2, hy - abs(cy) - sy / 2)
-            assert NARROW_GAP_M[0] - 1e-9 <= gap <= NARROW_GAP_M[1] + 1e-9
-            found += 1
-        assert Reachable(gaps, (gaps.start.x, gaps.start.y)).mask.any()
-    assert found >= 5

@@ -17,11 +17,11 @@ from hypothesis import strategies as st
 from learner.ingest import Ingest
 from learner.process import CreditLedger, Learner
 from learner.replay import ReplayBuffer
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch, decode_metrics, decode_weights
 from protocol.policy import ExportedPolicy
-from protocol.session import (
+from deploy.runtime.session import (
     RECEIPTS_COMPONENT,
     declare_alive,
     open_session,

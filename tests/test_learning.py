@@ -9,8 +9,8 @@ attempts that failed was a time-out at the 1,000-step episode limit); the random
 reaches 0 goals and collides 2-3 times. About 30-40 s on a shared 2-core machine.
 """
 
-from learner.train_local import train_local
-from protocol.config import load_config
+from deploy.train_local import train_local
+from deploy.runtime.config import load_config
 
 
 def test_sac_reaches_goals_in_env1():

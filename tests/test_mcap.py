@@ -29,19 +29,19 @@ from mcap.records import Chunk, Message as McapMessage
 from PIL import Image
 
 from protocol.camera import beam_angles
-from protocol.config import load_config
+from deploy.runtime.config import load_config
 from protocol.keys import Keys
-from protocol.mcap_log import (
-    LogReader, Recorder, camera_publisher, inspect_log, load_transitions, replay,
+from recorder import (
+    LogReader, Recorder, inspect_log, load_transitions, replay,
 )
-from protocol.mcap_log.cli_common import damage_exit_code
-from protocol.mcap_log.foxglove import ScanGeometry
-from protocol.mcap_log.inspection import format_text
-from protocol.mcap_log.plot import load_curves, plot
+from deploy.commands.common import damage_exit_code
+from recorder.foxglove import ScanGeometry
+from recorder.inspection import format_text
+from recorder.plot import load_curves, plot
 from protocol.messages import (
     DepthRequest, EpisodeStats, Metrics, TransitionBatch, decode, decode_transitions,
 )
-from protocol.session import (
+from deploy.runtime.session import (
     declare_publisher, episodes_publisher, metrics_publisher,
     open_session, transitions_publisher, wait_for,
 )
@@ -87,7 +87,7 @@ def recording(endpoint, tmp_path_factory):
         tpubs = [transitions_publisher(session, keys, a) for a in range(ACTORS)]
         epubs = [episodes_publisher(session, keys, a) for a in range(ACTORS)]
         mpub = metrics_publisher(session, keys, "learner")
-        cpub = camera_publisher(session, keys, 0)
+        cpub = declare_publisher(session, keys.camera(0), "metrics")
         bogus = declare_publisher(session, keys.metrics("bogus"), "metrics")
         for p in (*tpubs, *epubs, mpub, cpub, bogus):
             assert wait_for(lambda: p.matching_status.matching, 5.0)
@@ -229,19 +229,19 @@ def test_foxglove_channels_follow_the_official_schemas(recording):
 
 
 def test_scan_geometry_follows_the_sensor_config():
-    laser = load_config(None, ["env.fov_deg=270"]).env
-    g = ScanGeometry.from_env(laser)
+    laser = load_config(None, ["laser.fov_deg=270"])
+    g = ScanGeometry.from_config(laser)
     assert (g.start_angle, g.end_angle) == pytest.approx((-3 * np.pi / 4, 3 * np.pi / 4))
-    full = load_config(None, ["env.fov_deg=360", "env.n_beams=4"]).env
-    assert ScanGeometry.from_env(full) == ScanGeometry(-np.pi, np.pi / 2)
-    cam = load_config(None, ["env.obs=camera"]).env
-    a = beam_angles(cam.n_beams, cam.camera_width, cam.camera_hfov_deg)
-    g = ScanGeometry.from_env(cam)
+    full = load_config(None, ["laser.fov_deg=360", "env.n_beams=4"])
+    assert ScanGeometry.from_config(full) == ScanGeometry(-np.pi, np.pi / 2)
+    cam = load_config(None, ["env.obs=camera"])
+    a = beam_angles(cam.env.n_beams, cam.camera.width, cam.camera.hfov_deg)
+    g = ScanGeometry.from_config(cam)
     assert (g.start_angle, g.end_angle) == (a[0], a[-1]) and g.start_angle < 0 < g.end_angle
 
 
 def test_jpeg_camera_frames_decode_to_the_frame():
-    from protocol.mcap_log.foxglove import compressed_image
+    from recorder.foxglove import compressed_image
 
     y, x = np.mgrid[0:48, 0:64]
     rgb = np.stack([x * 4, y * 5, np.full_like(x, 128)], axis=-1).astype(np.uint8)
@@ -261,7 +261,7 @@ def test_commands_exit_non_zero_only_when_strict_or_nothing_read(recording, tmp_
                                                                  capsys):
     import argparse
 
-    from protocol.mcap_log import inspect_cli, replay_cli
+    from deploy.commands import inspect as inspect_cli, replay as replay_cli
 
     path, cfg, _ = recording
     data = path.read_bytes()
@@ -348,7 +348,7 @@ def test_inspect_accounts_for_actors_and_gaps(recording, capsys):
     assert float(ins.recorder["process_cpu_s"]) > 0
     text = format_text(ins)
     assert "complete" in text and "gaps (seq): 5" in text
-    from protocol.mcap_log import inspect_cli
+    from deploy.commands import inspect as inspect_cli
     import argparse
     parser = argparse.ArgumentParser()
     inspect_cli.add_arguments(parser)
@@ -458,7 +458,7 @@ def test_garbage_and_empty_files(tmp_path):
 
 def _record_process(endpoint: str, out: Path, run: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "protocol.mcap_log.record_cli", "--out", str(out),
+        [sys.executable, "-m", "deploy.commands.record", "--out", str(out),
          "--connect", endpoint, "--set", f"run.name={run}",
          "--set", "recorder.flush_interval_s=0.1", "--progress-every", "0"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -512,7 +512,7 @@ def test_run_recorder_child_ignores_ctrl_c_and_closes_on_sigterm(endpoint, tmp_p
     on SIGTERM."""
     import multiprocessing as mp
 
-    from protocol.mcap_log import run_recorder
+    from recorder import run_recorder
 
 
     run = "upchild"

@@ -12,8 +12,8 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from protocol.mcap_log import inspect_log, load_transitions
-from protocol.mcap_log.plot import plot
+from recorder import inspect_log, load_transitions
+from recorder.plot import plot
 from protocol.messages import decode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,8 +95,8 @@ def test_learner_warm_start_fills_its_buffer_from_the_log(up_run, tmp_path):
     """``learner.warm_start``: a fresh learner's replay buffer holds every transition
     of the recorded run before it trains, in the order they were recorded."""
     from learner.process import Learner, warm_start
-    from protocol.config import load_config
-    from protocol.session import free_tcp_endpoint, open_session, start_router
+    from deploy.runtime.config import load_config
+    from deploy.runtime.session import free_tcp_endpoint, open_session, start_router
 
     run_dir, summary = up_run
     endpoint = free_tcp_endpoint()
@@ -106,7 +106,7 @@ def test_learner_warm_start_fills_its_buffer_from_the_log(up_run, tmp_path):
     session = open_session(cfg, "learner")
     try:
         learner = Learner(cfg, session, tmp_path / "fresh")
-        added = warm_start(learner, str(run_dir / "run.mcap"))
+        added = warm_start(learner, load_transitions(run_dir / "run.mcap"))
         assert added == len(learner.buffer) == summary["transitions_received"] == STEPS
         first = next(iter(load_transitions(run_dir / "run.mcap")))
         stored = learner.buffer.sample(1)  # a sample must come from the recorded rows

@@ -11,7 +11,7 @@ import torch
 
 from learner.ddpg import DDPG
 from learner.sac import SAC
-from protocol.config import DDPGSection, SACSection
+from deploy.runtime.config import DDPGSection, SACSection
 from protocol.policy import ExportedPolicy, PolicyError, weight_shapes
 
 OBS, ACT = 14, 2

@@ -14,7 +14,7 @@ from learner.networks import EnsembleCritic, SquashedGaussianActor
 from learner.optim import FusedAdam
 from learner.sac import SAC
 from learner_reference import hand_batch, make_critic_constant, mlp_leaves, ref_mlp
-from protocol.config import SACSection
+from deploy.runtime.config import SACSection
 
 OBS, ACT, B = 5, 2, 8
 

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (
     DepthReply, DepthRequest, PolicyWeights, ProtocolError, TransitionBatch,
     decode_depth_reply, decode_depth_request, decode_transitions, decode_weights,
 )
-from protocol.session import (
+from deploy.runtime.session import (
     DEFAULT_ROUTER_ENDPOINT, declare_alive, episodes_publisher,
     free_tcp_endpoint, metrics_publisher, open_session, query_one, start_router,
     transitions_publisher, wait_for, wait_for_router, wait_matching, watch_alive,
@@ -320,7 +320,7 @@ def test_sessions_reconnect_when_the_router_restarts():
 
 STORM_CHILD = """
 import signal, sys, threading
-from protocol.session import stop_on_signals
+from deploy.runtime.session import stop_on_signals
 stop = threading.Event()
 stop_on_signals(stop, (signal.SIGTERM,))
 print("ready", flush=True)

@@ -11,7 +11,7 @@ from actors.robot import CAMERA_MOUNT_M, LASER_MOUNT_M, BODY_X_M
 from actors.scenario import parse_scenario
 from actors.sim import NavWorld
 from protocol.camera import beam_angles
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 
 WALL_X = 2.0  # inner face of the east wall of the 4 x 4 m test room
 
@@ -24,7 +24,7 @@ def room(**extra) -> dict:
 
 @pytest.fixture(scope="module")
 def world():
-    cfg = RunConfig().env
+    cfg = RunConfig()
     with NavWorld(parse_scenario(room(), "test-room"), cfg) as w:
         yield w
 
@@ -72,7 +72,7 @@ def test_laser_ranges_match_a_wall_at_known_distance(world):
     for a, r in zip(world.laser.angles, ranges):
         along = d / math.cos(a) if math.cos(a) > 1e-6 else math.inf
         side = 2.0 / abs(math.sin(a)) if abs(math.sin(a)) > 1e-6 else math.inf
-        expected = min(along, side, world.cfg.range_max_m)
+        expected = min(along, side, world.cfg.laser.range_max_m)
         assert r == pytest.approx(expected, abs=0.01), math.degrees(a)
     # beams are ordered right (negative angle) to left
     assert np.all(np.diff(world.laser.angles) > 0)
@@ -114,10 +114,10 @@ def test_camera_depth_matches_the_same_wall(world):
     x = 1.0
     rgb, depth = world.render_camera(x, 0.0, 0.0)
     cfg = world.cfg
-    assert rgb.shape == (cfg.camera_height, cfg.camera_width, 3) and rgb.dtype == np.uint8
-    assert depth.shape == (cfg.camera_height, cfg.camera_width) and depth.dtype == np.float32
+    assert rgb.shape == (cfg.camera.height, cfg.camera.width, 3) and rgb.dtype == np.uint8
+    assert depth.shape == (cfg.camera.height, cfg.camera.width) and depth.dtype == np.float32
     z = WALL_X - (x + CAMERA_MOUNT_M[0])  # a wall facing the camera has constant z-depth
-    assert depth[cfg.camera_height // 2] == pytest.approx(np.full(cfg.camera_width, z), abs=0.01)
+    assert depth[cfg.camera.height // 2] == pytest.approx(np.full(cfg.camera.width, z), abs=0.01)
     assert depth[-1].max() < z  # the bottom rows see the floor, closer than the wall
 
 
@@ -125,7 +125,7 @@ def test_oracle_ranges_match_rays_along_the_camera_beams(world):
     from actors.sensors import OracleDepth
 
     cfg = world.cfg
-    oracle = OracleDepth(cfg.n_beams, cfg.camera_hfov_deg, cfg.range_min_m, cfg.range_max_m)
+    oracle = OracleDepth(cfg.env.n_beams, cfg.camera.hfov_deg, cfg.laser.range_min_m, cfg.laser.range_max_m)
     for yaw in (0.0, math.radians(25.0), math.radians(-40.0)):
         rgb, depth = world.render_camera(1.0, 0.3, yaw)
         truth = world.camera_beam_ranges(1.0, 0.3, yaw)
@@ -133,8 +133,8 @@ def test_oracle_ranges_match_rays_along_the_camera_beams(world):
         # a few mm on walls seen obliquely
         assert oracle.ranges(rgb, depth) == pytest.approx(truth, rel=0.015, abs=0.005)
     # beams span the camera's FOV, not the laser's
-    a = beam_angles(cfg.n_beams, cfg.camera_width, cfg.camera_hfov_deg)
-    assert abs(a).max() < math.radians(cfg.camera_hfov_deg / 2)
+    a = beam_angles(cfg.env.n_beams, cfg.camera.width, cfg.camera.hfov_deg)
+    assert abs(a).max() < math.radians(cfg.camera.hfov_deg / 2)
 
 
 def test_render_from_a_pose_leaves_the_robot_alone(world):
@@ -186,7 +186,7 @@ def test_reset_is_deterministic_whatever_came_before():
         w.step(0.15, -1.0)
         return w.pose()
 
-    with NavWorld(parse_scenario(room(), "test-room"), RunConfig().env) as w:
+    with NavWorld(parse_scenario(room(), "test-room"), RunConfig()) as w:
         assert one_step(w) == one_step(w)  # the first episode of a fresh world, too
         first = run(w)
         w.reset(WALL_X - 0.2, 0.0, 0.0)  # an episode that ends against a wall
@@ -207,7 +207,7 @@ def test_randomised_appearance_changes_pixels_not_geometry(world):
 
 
 def test_two_worlds_in_one_process_are_independent(world):
-    other = NavWorld(parse_scenario(room(), "other-room"), RunConfig().env)
+    other = NavWorld(parse_scenario(room(), "other-room"), RunConfig())
     try:
         other.reset(0.0, 0.0, 0.0)
         for _ in range(10):
@@ -221,7 +221,7 @@ def test_two_worlds_in_one_process_are_independent(world):
 def test_obstacles_are_built_where_the_scenario_says(world):
     scn = parse_scenario(room(cylinders=[{"center": [1.0, 0.0], "radius_m": 0.25,
                                           "height_m": 0.5}]), "cyl-room")
-    with NavWorld(scn, RunConfig().env) as w:
+    with NavWorld(scn, RunConfig()) as w:
         w.reset(0.0, 0.0, 0.0)
         settle(w)
         x, y, yaw = w.pose()
@@ -236,7 +236,7 @@ def test_obstacles_are_built_where_the_scenario_says(world):
 
 def test_sector_rays_see_a_thin_pole_between_two_beams():
     """10 beams over 180 degrees are 20 degrees apart: a 3 cm pole 1 m straight ahead
-    falls between the -10 and +10 degree beams. With ``env.laser_rays_per_beam = 5``
+    falls between the -10 and +10 degree beams. With ``laser.rays_per_beam = 5``
     each beam is the minimum over its sector and both beams next to it see the pole."""
     from actors.sensors import sector_ray_angles
 
@@ -246,8 +246,8 @@ def test_sector_rays_see_a_thin_pole_between_two_beams():
                                           "height_m": 0.5}]), "pole-room")
     seen = {}
     for k in (1, 5):
-        cfg = RunConfig().env
-        cfg.laser_rays_per_beam = k
+        cfg = RunConfig()
+        cfg.laser.rays_per_beam = k
         with NavWorld(scn, cfg) as w:
             w.reset(0.0, 0.0, 0.0)
             settle(w)
@@ -265,7 +265,7 @@ def test_sector_rays_see_a_thin_pole_between_two_beams():
 def test_camera_sector_columns_see_a_thin_pole_between_two_beam_columns():
     """The camera's 10 beam columns over 128 pixels are 14 columns apart: a 3 cm pole
     1 m straight ahead falls between the two middle ones. With
-    ``env.camera_columns_per_beam = 5`` each beam is the minimum over its sector, in the
+    ``camera.columns_per_beam = 5`` each beam is the minimum over its sector, in the
     rendered oracle and in the raycast alike."""
     from actors.sensors import OracleDepth
     from protocol.camera import sector_columns
@@ -277,10 +277,10 @@ def test_camera_sector_columns_see_a_thin_pole_between_two_beam_columns():
                                           "radius_m": 0.03, "height_m": 0.5}]), "pole-room")
     seen = {}
     for k in (1, 5):
-        cfg = RunConfig().env
-        cfg.camera_columns_per_beam = k
-        oracle = OracleDepth(cfg.n_beams, cfg.camera_hfov_deg, cfg.range_min_m,
-                             cfg.range_max_m, columns_per_beam=k)
+        cfg = RunConfig()
+        cfg.camera.columns_per_beam = k
+        oracle = OracleDepth(cfg.env.n_beams, cfg.camera.hfov_deg, cfg.laser.range_min_m,
+                             cfg.laser.range_max_m, columns_per_beam=k)
         with NavWorld(scn, cfg) as w:
             w.reset(0.0, 0.0, 0.0)
             settle(w)

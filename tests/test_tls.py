@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from deploy.commands import certs
-from protocol.session import free_tcp_endpoint, open_session, wait_for, wait_for_router
+from deploy.runtime.session import free_tcp_endpoint, open_session, wait_for, wait_for_router
 from test_faults_harness import Observer, Roles, fast_config
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None,

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from protocol.config import load_config
+from deploy.runtime.config import load_config
 from protocol.keys import Keys
 from protocol.messages import decode_metrics
-from protocol.session import free_tcp_endpoint, open_session
+from deploy.runtime.session import free_tcp_endpoint, open_session
 
 # Small, fast settings: updates start early and weights go out often, so two actors see
 # several versions within a couple of thousand steps on a 2-core machine.

@@ -32,7 +32,7 @@ def test_world_show_camera_adds_the_frame_and_its_depth(tmp_path):
     plain, with_camera = tmp_path / "map.png", tmp_path / "camera.png"
     assert main(["world", "show", "env2", "--out", str(plain)]) == 0
     assert main(["world", "show", "env2", "--out", str(with_camera), "--camera",
-                 "--set", "env.camera_width=64", "--set", "env.camera_height=48"]) == 0
+                 "--set", "camera.width=64", "--set", "camera.height=48"]) == 0
     a, b = read_png(plain), read_png(with_camera)
     assert b.shape[1] > 1.5 * a.shape[1]  # three panels side by side
 

@@ -59,7 +59,7 @@ def claim_first_id(session, cfg, count: int, hostname: str | None = None):
     """Choose this machine's block (:func:`auto_first_id` against the live tokens) and
     claim it; returns ``(first_id, claim token)`` (keep the token while the actors run)."""
     from protocol.keys import Keys
-    from protocol.session import AliveWatcher, declare_alive
+    from deploy.runtime.session import AliveWatcher, declare_alive
 
     keys = Keys(cfg.run.name)
     watcher = AliveWatcher(session, keys)
@@ -77,7 +77,7 @@ def claim_first_id(session, cfg, count: int, hostname: str | None = None):
 def run(args: argparse.Namespace) -> int:
     from actors.process import limit_threads, run_actor
     from deploy.supervisor import Supervisor
-    from protocol.session import ROUTER_WAIT_S, open_session, stop_on_signals
+    from deploy.runtime.session import ROUTER_WAIT_S, open_session, stop_on_signals
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)

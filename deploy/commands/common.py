@@ -1,6 +1,11 @@
-"""Options every role's command shares (defined in :mod:`protocol.cli_args`)."""
+"""Options the role commands share (defined in :mod:`deploy.runtime.cli_args`)."""
 
-from protocol.cli_args import add_role_arguments
-from protocol.cli_args import config_from_args as role_config
+from deploy.runtime.cli_args import (
+    add_config_arguments, add_role_arguments, add_zenoh_arguments, config_from_args,
+)
+from recorder.reader import damage_exit_code
 
-__all__ = ["add_role_arguments", "role_config"]
+role_config = config_from_args
+
+__all__ = ["add_config_arguments", "add_role_arguments", "add_zenoh_arguments",
+           "config_from_args", "damage_exit_code", "role_config"]

@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from depth_service.service import run_depth_service
-    from protocol.config import apply_table
+    from deploy.runtime.config import apply_table
 
     cfg = role_config(args)
     table = {"device": args.device, "weights": args.weights, "max_batch": args.max_batch,

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from depth_service.losses import range_metrics
     from depth_service.monodepth2_io import load_configured_model, load_depth_weights
     from depth_service.train import evaluate_depth
-    from protocol.config import load_config
+    from deploy.runtime.config import load_config
 
     started = time.perf_counter()
     cfg = load_config(args.config, args.overrides)
@@ -73,19 +73,19 @@ def run(args: argparse.Namespace) -> int:
     model = load_depth_weights(args.weights) if args.weights else load_configured_model(cfg.depth)
     data = render_depth_dataset(args.worlds, args.frames, cfg, seed, randomise=args.randomise,
                                 progress=not args.no_progress)
-    e = cfg.env
+    e = cfg
 
     def evaluate(idx: np.ndarray) -> dict[str, Any]:
-        return evaluate_depth(model, data["rgb"][idx], data["depth"][idx], e.camera_hfov_deg,
-                              e.n_beams, e.range_min_m, e.range_max_m, band=band,
-                              columns_per_beam=e.camera_columns_per_beam,
+        return evaluate_depth(model, data["rgb"][idx], data["depth"][idx], e.camera.hfov_deg,
+                              e.env.n_beams, e.laser.range_min_m, e.laser.range_max_m, band=band,
+                              columns_per_beam=e.camera.columns_per_beam,
                               true_ranges=data["laser"][idx])
 
     everything = evaluate(np.arange(len(data["rgb"])))
     per_world = {str(name): evaluate(np.flatnonzero(data["world"] == k))
                  for k, name in enumerate(data["world_names"])}
     pred_ranges = _pseudo_laser(model, data["rgb"], cfg, band)
-    inside = data["laser"] < e.range_max_m
+    inside = data["laser"] < e.laser.range_max_m
     laser = everything["laser"]
     result: dict[str, Any] = {
         "mae_m": laser["mae_m"], "abs_rel": laser["abs_rel"],
@@ -122,9 +122,9 @@ def _pseudo_laser(model, rgb: np.ndarray, cfg, band: int, chunk: int = 32) -> np
     """Ranges (N, n) through the service's own path (:class:`PseudoLaser`)."""
     from depth_service.pseudo_laser import PseudoLaser
 
-    e = cfg.env
-    laser = PseudoLaser(model, e.camera_hfov_deg, e.n_beams, e.range_min_m, e.range_max_m,
-                        band=band, columns_per_beam=e.camera_columns_per_beam)
+    e = cfg
+    laser = PseudoLaser(model, e.camera.hfov_deg, e.env.n_beams, e.laser.range_min_m, e.laser.range_max_m,
+                        band=band, columns_per_beam=e.camera.columns_per_beam)
     return np.concatenate([laser(rgb[i:i + chunk]) for i in range(0, len(rgb), chunk)])
 
 
@@ -142,12 +142,12 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
     from depth_service.model import predict_depth
     from protocol.camera import beam_angles
 
-    e = cfg.env
+    e = cfg
     rows = [int(i) for k in range(len(data["world_names"]))
             for i in np.flatnonzero(data["world"] == k)[
                 np.linspace(0, np.sum(data["world"] == k) - 1, per_world + 2)[1:-1].astype(int)]]
     pred = predict_depth(model, data["rgb"][rows])
-    angles = beam_angles(e.n_beams, e.camera_width, e.camera_hfov_deg)
+    angles = beam_angles(e.env.n_beams, e.camera.width, e.camera.hfov_deg)
     fig, axes = plt.subplots(len(rows), 4, figsize=(15, 3.2 * len(rows)), squeeze=False)
     for r, (i, ax) in enumerate(zip(rows, axes)):
         name = str(data["world_names"][data["world"][i]])
@@ -158,7 +158,7 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
         im = ax[2].imshow(true_depth, cmap="viridis", vmin=0, vmax=8)
         fig.colorbar(im, ax=ax[2], fraction=0.035, label="m")
         for a in ax[:3]:
-            a.axhline(e.camera_height // 2, color="w", lw=0.5, ls=":")
+            a.axhline(e.camera.height // 2, color="w", lw=0.5, ls=":")
             a.set_xticks([]), a.set_yticks([])
         ax[0].set_title(f"{name}, frame {i}: camera", fontsize=9)
         ax[1].set_title("predicted disparity", fontsize=9)
@@ -172,7 +172,7 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
             px, py = x + ranges * np.cos(yaw + angles), y + ranges * np.sin(yaw + angles)
             lines += ax[3].plot(px, py, style, ms=4, lw=0.9, label=label, zorder=5)
         ax[3].plot([x], [y], "k^", ms=6, zorder=6)
-        (hx, hy), reach = scn.half_extent, e.range_max_m + 0.3  # the laser's reach, in the arena
+        (hx, hy), reach = scn.half_extent, e.laser.range_max_m + 0.3  # the laser's reach, in the arena
         ax[3].set_xlim(max(x - reach, -hx - 0.2), min(x + reach, hx + 0.2))
         ax[3].set_ylim(max(y - reach, -hy - 0.2), min(y + reach, hy + 0.2))
         ax[3].set_aspect("equal")

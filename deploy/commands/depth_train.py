@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     from actors.dataset import render_depth_dataset, training_worlds
     from depth_service.monodepth2_io import save_depth_checkpoint
     from depth_service.train import evaluate_depth, train_depth
-    from protocol.config import load_config
+    from deploy.runtime.config import load_config
 
     started = time.perf_counter()
     cfg = load_config(args.config, args.overrides)
@@ -101,9 +101,9 @@ def run(args: argparse.Namespace) -> int:
         val=(val["rgb"], val["depth"]), band_weight=args.band_weight,
         band_rows=args.band_rows, min_depth=cfg.depth.min_depth_m,
         max_depth=cfg.depth.max_depth_m, device=device)
-    e = cfg.env
-    val_eval = evaluate_depth(model, val["rgb"], val["depth"], e.camera_hfov_deg, e.n_beams,
-                              e.range_min_m, e.range_max_m, band=cfg.depth.row_band,
+    e = cfg
+    val_eval = evaluate_depth(model, val["rgb"], val["depth"], e.camera.hfov_deg, e.env.n_beams,
+                              e.laser.range_min_m, e.laser.range_max_m, band=cfg.depth.row_band,
                               true_ranges=val["laser"], device=device)
     out = Path(args.out)
     report: dict[str, Any] = {

@@ -1,14 +1,14 @@
 """``zenav distill``: teach a camera policy to drive like a laser policy (DAgger).
 
     zenav distill --teacher laser-env2-sector --student camera-env2-sector \\
-        --world env2 --set env.random_layouts=0.75 --out runs/distill
+        --world env2 --set randomisation.random_layouts=0.75 --out runs/distill
 
 The student starts from ``--student`` (a camera policy; its sensor settings are used)
 and sees the depth network's pseudo-laser, run in each worker process. Every round
 writes ``OUT/round-K.npz``, appends its statistics to ``OUT/distill.json`` (drawn in
 ``OUT/distill.png``) and updates ``OUT/summary.json`` (as ``zenav up`` does); the last
 round is also ``OUT/policy.npz``, ready for ``zenav eval``. See
-:mod:`learner.distill` for the algorithm.
+:mod:`deploy.distill` for the algorithm.
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ import json
 import time
 from pathlib import Path
 
-from protocol.cli_args import add_config_arguments
-from protocol.config import keys_set, load_config
+from deploy.runtime.cli_args import add_config_arguments
+from deploy.runtime.config import keys_set, load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from learner.distill import DistillSettings
+    from deploy.distill import DistillSettings
 
     d = DistillSettings()
     parser.add_argument("--teacher", required=True,
@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from actors.evaluate import apply_sensor
     from deploy.commands.eval import load_policy
-    from learner.distill import DistillSettings, distill
+    from deploy.distill import DistillSettings, distill
 
     for name in ("iterations", "steps", "epochs", "jobs"):
         if getattr(args, name) < 1:
@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     student, student_path, student_env = load_policy(args.student)
     cfg = load_config(args.config, args.overrides)
     apply_sensor(cfg, student_env or {}, keys_set(args.overrides, "env"))
-    cfg.env.obs, cfg.env.world, cfg.env.depth_backend = "camera", args.world, args.depth
+    cfg.env.obs, cfg.env.world, cfg.camera.depth_backend = "camera", args.world, args.depth
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = DistillSettings(iterations=args.iterations, steps=args.steps, beta=args.beta,

@@ -14,8 +14,8 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from protocol.cli_args import add_config_arguments
-from protocol.config import keys_set, load_config
+from deploy.runtime.cli_args import add_config_arguments
+from deploy.runtime.config import keys_set, load_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if shown:
         print("the policy's training sensor: " + ", ".join(f"env.{k} = {v}"
                                                          for k, v in shown.items()))
-    cfg.env.depth_backend = args.depth
+    cfg.camera.depth_backend = args.depth
     print(f"evaluating {path.name} ({policy.algo}, version {policy.version}) on "
           f"{args.world}, {cfg.env.obs} observations, {args.runs} runs", flush=True)
     if cfg.env.obs == "camera" and args.depth == "service":
@@ -133,7 +133,7 @@ def _with_depth_service(cfg, policy, args):
     from deploy.supervisor import Supervisor
     from deploy.up import _wait_for_roles
     from depth_service.service import run_depth_service
-    from protocol.session import free_tcp_endpoint, open_session, start_router
+    from deploy.runtime.session import free_tcp_endpoint, open_session, start_router
 
     endpoint = free_tcp_endpoint()
     child = copy.deepcopy(cfg)

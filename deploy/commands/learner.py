@@ -19,11 +19,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from learner.process import run_learner
+    from recorder.reader import load_transitions
 
     cfg = role_config(args)
     if args.run_dir:
         cfg.run.run_dir = args.run_dir
     if args.warm_start:
         cfg.learner.warm_start = args.warm_start
-    run_learner(cfg.to_toml(), cfg.run.run_dir, handle_sigint=True)
+    run_learner(cfg.to_toml(), cfg.run.run_dir, handle_sigint=True,
+                load_transitions=load_transitions)
     return 0

@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from protocol.session import start_router, stop_on_signals, zenoh_config
+    from deploy.runtime.session import start_router, stop_on_signals, zenoh_config
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)

@@ -7,11 +7,11 @@ import argparse
 import signal
 import threading
 
-from protocol.mcap_log.cli_common import (
+from deploy.commands.common import (
     add_config_arguments, add_zenoh_arguments, config_from_args, damage_exit_code,
 )
-from protocol.mcap_log.replay import replay
-from protocol.session import open_session, stop_on_signals
+from recorder.replay import replay
+from deploy.runtime.session import open_session, stop_on_signals
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -7,7 +7,7 @@
   ``{"dtype", "shape", "data"}``; ``data`` is msgpack ``bin``, which JSON Schema has no
   type for, so it is described but not typed.
 - Foxglove channels (``message_encoding="json"``): the official schemas copied unchanged
-  into ``protocol/foxglove_schemas/``.
+  into ``recorder/foxglove_schemas/``.
 - The plain JSON channels ``/episodes`` and ``/metrics/<component>``.
 """
 
@@ -151,7 +151,7 @@ def foxglove_schema(name: str) -> bytes:
     """The official JSON schema of Foxglove type ``name`` (``foxglove.LaserScan`` ...)."""
     if name not in FOXGLOVE_TYPES:
         raise ValueError(f"no Foxglove schema {name!r} shipped; have {list(FOXGLOVE_TYPES)}")
-    file = resources.files("protocol.foxglove_schemas") / f"{name.split('.', 1)[1]}.json"
+    file = resources.files("recorder.foxglove_schemas") / f"{name.split('.', 1)[1]}.json"
     return file.read_bytes()
 
 

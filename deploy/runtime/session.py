@@ -53,7 +53,7 @@ from typing import Any
 import zenoh
 
 from protocol.codec import ProtocolError
-from protocol.config import RunConfig, ZenohSection
+from deploy.runtime.config import RunConfig, ZenohSection
 from protocol.keys import Keys, check_name
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from protocol.mcap_log.plot import plot, resolve_log
+from recorder.plot import plot, resolve_log
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import argparse
 
-from protocol.config import RunConfig, load_config
+from deploy.runtime.config import RunConfig, load_config
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:

@@ -7,10 +7,10 @@ import sys
 import time
 from pathlib import Path
 
-from protocol.mcap_log.cli_common import (
+from deploy.commands.common import (
     add_config_arguments, add_zenoh_arguments, config_from_args,
 )
-from protocol.mcap_log.recorder import RecordStats, record_until_stopped
+from recorder.recorder import RecordStats, record_until_stopped
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if stats.errors == 0 else 1
 
 
-if __name__ == "__main__":  # python -m protocol.mcap_log.record_cli (tests, bench)
+if __name__ == "__main__":  # python -m deploy.commands.record (tests, bench)
     parser = argparse.ArgumentParser(prog="zenav record")
     add_arguments(parser)
     sys.exit(run(parser.parse_args()))

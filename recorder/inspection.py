@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from protocol.codec import ProtocolError
-from protocol.mcap_log.reader import LogReader, ReadReport
-from protocol.mcap_log.writer import RECORDER_METADATA
+from recorder.reader import LogReader, ReadReport
+from recorder.writer import RECORDER_METADATA
 from protocol.messages import EpisodeStats, Metrics, TransitionBatch, decode
 
 MAX_GAPS_LISTED = 10

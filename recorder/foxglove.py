@@ -1,7 +1,7 @@
 """Foxglove-viewable JSON messages built from zenav messages.
 
 Every function returns plain dicts that follow the official Foxglove JSON schemas in
-``protocol/foxglove_schemas/`` field for field (timestamps ``{"sec", "nsec"}``, poses as
+``recorder/foxglove_schemas/`` field for field (timestamps ``{"sec", "nsec"}``, poses as
 position + quaternion). Frames: ``world`` (the simulator's fixed frame, z up) and
 ``actor<id>/base`` (the robot base: x forward, y left), linked by a FrameTransform so the
 3D panel places each LaserScan where the robot is.
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from protocol.camera import beam_angles
-from protocol.config import EnvSection
+from deploy.runtime.config import RunConfig
 from protocol.messages import DepthRequest, EpisodeStats, Metrics
 
 WORLD_FRAME = "world"
@@ -61,18 +61,18 @@ class ScanGeometry:
     end_angle: float
 
     @classmethod
-    def from_env(cls, env: EnvSection) -> ScanGeometry:
+    def from_config(cls, cfg: RunConfig) -> ScanGeometry:
         """Laser mode: ``n_beams`` evenly over ``fov_deg`` (a full circle does not repeat
         its first beam); camera mode: the pseudo-laser beams of :func:`beam_angles`."""
-        n = env.n_beams
-        if env.obs == "camera":
-            a = beam_angles(n, env.camera_width, env.camera_hfov_deg)
+        n, laser = cfg.env.n_beams, cfg.laser
+        if cfg.env.obs == "camera":
+            a = beam_angles(n, cfg.camera.width, cfg.camera.hfov_deg)
             return cls(float(a[0]), float(a[-1]))
         if n == 1:
             return cls(0.0, 0.0)
-        if env.fov_deg >= 360.0:
+        if laser.fov_deg >= 360.0:
             return cls(-math.pi, math.pi - 2.0 * math.pi / n)
-        half = math.radians(env.fov_deg) / 2.0
+        half = math.radians(laser.fov_deg) / 2.0
         return cls(-half, half)
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.codec import ProtocolError
-from protocol.mcap_log.reader import LogReader, ReadReport
+from recorder.reader import LogReader, ReadReport
 from protocol.messages import EpisodeStats, Metrics, TransitionBatch, decode
 
 LEARNER = "learner"

@@ -2,12 +2,12 @@
 
 Only raw channels (``message_encoding="msgpack"``, topic ``zenav/<run>/...``) are
 republished, byte for byte; the Foxglove channels are derived data and stay in the file.
-Each key gets a publisher with the QoS of its kind (:data:`protocol.session.QOS`):
+Each key gets a publisher with the QoS of its kind (:data:`deploy.runtime.session.QOS`):
 transitions and episodes are reliable with BLOCK congestion control, so a listening
 learner receives every batch. Pacing follows the recorded receive times (log time):
 ``rate=1`` is recorded speed, ``rate=2`` twice as fast, ``rate=None`` as fast as
 possible. A damaged file replays everything before the damage (see
-:class:`protocol.mcap_log.reader.LogReader`).
+:class:`recorder.reader.LogReader`).
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ from pathlib import Path
 
 import zenoh
 
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.keys import ROOT, Keys
-from protocol.mcap_log.reader import LogMessage, LogReader, ReadReport
-from protocol.mcap_log.recorder import RAW_ENCODING, key_kind
-from protocol.session import declare_publisher, open_session, wait_matching
+from recorder.reader import LogMessage, LogReader, ReadReport
+from recorder.recorder import RAW_ENCODING, key_kind
+from deploy.runtime.session import declare_publisher, open_session, wait_matching
 
 _PUBLISHER_KIND = {"transitions": "transitions", "episodes": "episodes", "weights": "weights"}
 """QoS kind per key kind; everything else (metrics, camera, unknown) gets ``metrics``."""

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from protocol.config import RunConfig
+from deploy.runtime.config import RunConfig
 from protocol.policy import ExportedPolicy
 
 
@@ -81,9 +81,9 @@ class LocalDepth:
 def teacher_observation(env, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """``obs`` with its ranges replaced by the laser's at the robot's pose (what a
     laser policy would see in the student's place)."""
-    n = env.cfg.n_beams
+    n = env.cfg.env.n_beams
     out = obs.copy()
-    out[:n] = env.world.scan(rng) / env.cfg.range_max_m
+    out[:n] = env.world.scan(rng) / env.cfg.laser.range_max_m
     return out
 
 
@@ -101,7 +101,7 @@ def collect(job: dict[str, Any]) -> dict[str, Any]:
     student = ExportedPolicy.from_arrays(*job["student"])
     teacher = ExportedPolicy.from_arrays(*job["teacher"])
     # "service" here means the depth network, run in this process
-    depth = cfg.env.depth_backend
+    depth = cfg.camera.depth_backend
     env = NavEnv(world=cfg.env.world, obs="camera", config=cfg,
                  depth_backend=LocalDepth(cfg) if depth == "service" else depth)
     rng = np.random.default_rng(job["seed"])

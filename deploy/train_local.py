@@ -4,7 +4,7 @@ The same pieces as the distributed system (replay buffer, agent, warm-up, update
 ratio from the config) in the simplest arrangement, for tests, debugging and a learning
 curve on one machine. ``world`` / ``obs`` pick the env (``zenav/Nav-v0``).
 
-    python -m learner.train_local --steps 30000 --world env1 --set sac.lr_actor=3e-4
+    python -m deploy.train_local --steps 30000 --world env1 --set sac.lr_actor=3e-4
 
 prints one line per curve point on stderr and the whole result as JSON on stdout.
 
@@ -27,7 +27,7 @@ import torch
 
 from learner import make_agent
 from learner.replay import ReplayBuffer
-from protocol.config import RunConfig, load_config
+from deploy.runtime.config import RunConfig, load_config
 
 ENV_ID = "zenav/Nav-v0"
 

@@ -41,7 +41,7 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 
 from protocol.codec import ProtocolError
-from protocol.mcap_log.writer import CHANNEL_METADATA
+from recorder.writer import CHANNEL_METADATA
 from protocol.messages import TransitionBatch, decode_transitions
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -295,3 +295,10 @@ def load_transitions(path: str | Path) -> Iterator[TransitionBatch]:
     """The recorded TransitionBatch messages of ``path`` for a warm start (``learner.
     warm_start``); tolerant of damage. Use :class:`LogReader` to also get the report."""
     return LogReader(path).transitions()
+
+
+def damage_exit_code(report: ReadReport, strict: bool) -> int:
+    """0, or 1 when the file is damaged and ``strict`` is set or nothing could be read."""
+    if report.damaged and (strict or report.messages == 0):
+        return 1
+    return 0

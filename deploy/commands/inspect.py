@@ -7,8 +7,8 @@ import argparse
 import json
 import sys
 
-from protocol.mcap_log.cli_common import damage_exit_code
-from protocol.mcap_log.inspection import format_text, inspect_log
+from deploy.commands.common import damage_exit_code
+from recorder.inspection import format_text, inspect_log
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

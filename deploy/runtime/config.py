@@ -1,7 +1,7 @@
 """The run configuration: one TOML file that every zenav process reads.
 
-Each section is a dataclass whose defaults are the paper's values (Tran & Ly, see
-DESIGN.md section 1) or, where the paper is silent, a documented choice. A field's
+Each section is a dataclass whose defaults are the paper's values (Tran & Ly) or, where
+the paper is silent, a documented choice. A field's
 ``metadata`` may carry ``min`` / ``max`` (inclusive) and ``choices``; loading checks
 types and ranges and names the offending key and file in the error.
 
@@ -59,66 +59,91 @@ class ZenohSection:
 @dataclass
 class EnvSection:
     world: str = _f("env2", "built-in world (env1, env2, eval1, eval2) or scenario file")
-    obs: str = _f("laser", "range source", choices=("laser", "camera"))
-    n_beams: int = _f(10, "ranges in the observation (paper: 10)", min=1, max=360)
-    fov_deg: float = _f(180.0, "laser field of view, degrees (Tai et al.: -90..+90)",
-                        min=1.0, max=360.0)
-    laser_rays_per_beam: int = _f(1, "rays per laser beam, spread over its sector; each "
-                                  "range is their minimum (sees thin obstacles between "
-                                  "beams); paper: 1", min=1, max=32)
-    range_min_m: float = _f(0.12, "laser minimum range (LDS-01)", min=0.0)
-    range_max_m: float = _f(3.5, "laser maximum range (LDS-01)", min=0.1, max=100.0)
-    laser_noise_std_m: float = _f(0.0, "Gaussian noise added to each range", min=0.0)
+    obs: str = _f("laser", "range source of the observation", choices=("laser", "camera"))
+    n_beams: int = _f(10, "ranges in the observation, laser or pseudo-laser (paper: 10)",
+                      min=1, max=360)
+    max_episode_steps: int = _f(1000, "time limit (truncation) in control steps", min=1)
+    goal_tolerance_m: float = _f(0.2, "c_d: goal reached when distance <= this", min=0.01)
+
+
+@dataclass
+class RobotSection:
     v_min: float = _f(0.0, "linear speed at action -1, m/s")
     v_max: float = _f(0.22, "linear speed at action +1, m/s (Burger max)", min=0.0)
     w_max: float = _f(2.0, "angular speed at action +-1, rad/s", min=0.0)
     control_dt_s: float = _f(0.1, "seconds between actions", min=0.005, max=2.0)
     physics_dt_s: float = _f(0.02, "fixed physics step, seconds", min=0.0005, max=0.1)
-    max_episode_steps: int = _f(1000, "time limit (truncation) in control steps", min=1)
-    goal_tolerance_m: float = _f(0.2, "c_d: goal reached when distance <= this", min=0.01)
-    r_arrive: float = _f(150.0, "reward on reaching a goal (paper)")
-    r_collision: float = _f(-200.0, "reward on a collision (paper)")
-    c_r: float = _f(500.0, "progress reward factor (paper)")
-    c_near: float = _f(0.0, "penalty per step when the nearest range is under near_m, "
-                       "growing linearly to c_near at 0 m; 0 = off (paper)", min=0.0)
-    near_m: float = _f(0.3, "distance under which c_near applies, m", min=0.01)
-    bumper_margin_m: float = _f(0.0, "training worlds: a step also ends as a collision "
-                                "when the body's outline comes this near an obstacle (m), "
-                                "a virtual bumper that teaches a margin; routes "
-                                "(evaluation) keep the real bumper; 0 = off (paper)",
-                                min=0.0, max=0.5)
-    camera_width: int = _f(128, "camera image width, pixels", min=8, max=4096)
-    camera_height: int = _f(96, "camera image height, pixels", min=8, max=4096)
-    camera_hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",
-                                min=10.0, max=170.0)
-    camera_columns_per_beam: int = _f(1, "image columns per pseudo-laser beam, spread "
-                                      "over its sector; each range is their minimum (the "
-                                      "camera's laser_rays_per_beam); paper: 1", min=1, max=64)
-    camera_memory_s: float = _f(0.0, "camera mode: remember the camera's hits for this "
-                                "long (odometry frame) and observe a laser-like scan over "
-                                "fov_deg, each beam the nearest point in its sector "
-                                "(actors/scan_memory.py); 0 = the camera's own beams (paper)",
-                                min=0.0, max=60.0)
-    camera_clear_min_m: float = _f(0.0, "scan memory: a remembered point nearer the "
-                                   "camera than this stays when it comes back into view "
-                                   "(a monocular network misreads what is this close) and "
-                                   "is forgotten only by age, like a costmap's "
-                                   "raytrace_min_range; 0 = every point in view is replaced",
-                                   min=0.0, max=5.0)
-    depth_backend: str = _f("oracle", "camera-mode range source: the depth service over "
+
+
+@dataclass
+class LaserSection:
+    fov_deg: float = _f(180.0, "laser field of view, degrees (Tai et al.: -90..+90); also "
+                        "the span of the camera's scan memory", min=1.0, max=360.0)
+    rays_per_beam: int = _f(1, "rays per laser beam, spread over its sector; each range is "
+                            "their minimum (sees thin obstacles between beams); paper: 1",
+                            min=1, max=32)
+    range_min_m: float = _f(0.12, "minimum range (LDS-01), laser and pseudo-laser", min=0.0)
+    range_max_m: float = _f(3.5, "maximum range (LDS-01), laser and pseudo-laser",
+                            min=0.1, max=100.0)
+    noise_std_m: float = _f(0.0, "Gaussian noise added to each range (also the raycast "
+                            "camera backend's)", min=0.0)
+
+
+@dataclass
+class CameraSection:
+    width: int = _f(128, "camera image width, pixels", min=8, max=4096)
+    height: int = _f(96, "camera image height, pixels", min=8, max=4096)
+    hfov_deg: float = _f(80.0, "camera horizontal field of view, degrees",
+                         min=10.0, max=170.0)
+    columns_per_beam: int = _f(1, "image columns per pseudo-laser beam, spread over its "
+                               "sector; each range is their minimum (the camera's "
+                               "laser.rays_per_beam); paper: 1", min=1, max=64)
+    memory_s: float = _f(0.0, "remember the camera's hits for this long (odometry frame) "
+                         "and observe a laser-like scan over laser.fov_deg, each beam the "
+                         "nearest point in its sector (actors/scan_memory.py); 0 = the "
+                         "camera's own beams (paper)", min=0.0, max=60.0)
+    depth_backend: str = _f("oracle", "range source in camera mode: the depth service over "
                             "Zenoh, the ground-truth 'oracle' depth row, or 'raycast': the "
                             "oracle's ranges cast as rays along the camera beams, no image "
-                            "rendered (about 4x faster training; no camera frames recorded; "
-                            "laser_noise_std_m applies)",
+                            "rendered (about 4x faster training; no camera frames recorded)",
                             choices=("service", "oracle", "raycast"))
-    start_jitter_m: float = _f(0.0, "uniform jitter of the start position", min=0.0)
+
+
+@dataclass
+class RewardSection:
+    r_arrive: float = _f(150.0, "reward on reaching a goal (paper)")
+    r_collision: float = _f(-200.0, "reward on a collision (paper)")
+    c_r: float = _f(500.0, "progress reward factor, per metre of goal distance (paper)")
+
+
+@dataclass
+class RandomisationSection:
+    start_jitter_m: float = _f(0.0, "uniform jitter of the start position, m", min=0.0)
     random_layouts: float = _f(0.0, "share of training episodes played in a fresh random "
                                "office-like layout (rooms, doors, furniture; "
                                "actors.layouts.room_layout) instead of env.world; 0 = never",
                                min=0.0, max=1.0)
-    narrow_gaps: float = _f(0.0, "share of those random layouts that also get 1-2 desks "
-                            "0.45-0.7 m from an outer wall (narrow passages, as in eval2); "
-                            "0 = never", min=0.0, max=1.0)
+
+
+RENAMED = {
+    **{f"env.{k}": f"robot.{k}" for k in ("v_min", "v_max", "w_max", "control_dt_s",
+                                          "physics_dt_s")},
+    "env.fov_deg": "laser.fov_deg", "env.laser_rays_per_beam": "laser.rays_per_beam",
+    "env.range_min_m": "laser.range_min_m", "env.range_max_m": "laser.range_max_m",
+    "env.laser_noise_std_m": "laser.noise_std_m",
+    "env.camera_width": "camera.width", "env.camera_height": "camera.height",
+    "env.camera_hfov_deg": "camera.hfov_deg",
+    "env.camera_columns_per_beam": "camera.columns_per_beam",
+    "env.camera_memory_s": "camera.memory_s", "env.depth_backend": "camera.depth_backend",
+    **{f"env.{k}": f"reward.{k}" for k in ("r_arrive", "r_collision", "c_r")},
+    **{f"env.{k}": f"randomisation.{k}" for k in ("start_jitter_m", "random_layouts")},
+}
+"""Old key -> new key: an old name fails with a message that names the new one."""
+
+REMOVED = {k: "not adopted by any shipped policy and removed (RESULTS.md cites the "
+              "commit that had it)"
+           for k in ("env.c_near", "env.near_m", "env.bumper_margin_m",
+                     "env.camera_clear_min_m", "env.narrow_gaps")}
 
 
 @dataclass
@@ -217,6 +242,11 @@ class RunConfig:
     run: RunSection = field(default_factory=RunSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     env: EnvSection = field(default_factory=EnvSection)
+    robot: RobotSection = field(default_factory=RobotSection)
+    laser: LaserSection = field(default_factory=LaserSection)
+    camera: CameraSection = field(default_factory=CameraSection)
+    reward: RewardSection = field(default_factory=RewardSection)
+    randomisation: RandomisationSection = field(default_factory=RandomisationSection)
     actors: ActorsSection = field(default_factory=ActorsSection)
     learner: LearnerSection = field(default_factory=LearnerSection)
     sac: SACSection = field(default_factory=SACSection)
@@ -302,6 +332,10 @@ def _apply(cfg: RunConfig, data: dict[str, Any], source: str) -> None:
         fields = {f.name: f for f in dataclasses.fields(section)}
         for key, value in svalues.items():
             where = f"{source}: {sname}.{key}"
+            if f"{sname}.{key}" in RENAMED:
+                raise ConfigError(f"{where}: renamed to {RENAMED[f'{sname}.{key}']}")
+            if f"{sname}.{key}" in REMOVED:
+                raise ConfigError(f"{where}: {REMOVED[f'{sname}.{key}']}")
             if key not in fields:
                 raise ConfigError(f"{where}: unknown key; known keys of [{sname}]: "
                                   f"{sorted(fields)}")
@@ -310,13 +344,12 @@ def _apply(cfg: RunConfig, data: dict[str, Any], source: str) -> None:
 
 
 def _check_cross(cfg: RunConfig, source: str) -> None:
-    e = cfg.env
-    if e.range_min_m >= e.range_max_m:
-        raise ConfigError(f"{source}: env.range_min_m must be below env.range_max_m")
-    if e.v_min > e.v_max:
-        raise ConfigError(f"{source}: env.v_min must not exceed env.v_max")
-    if e.physics_dt_s > e.control_dt_s:
-        raise ConfigError(f"{source}: env.physics_dt_s must not exceed env.control_dt_s")
+    if cfg.laser.range_min_m >= cfg.laser.range_max_m:
+        raise ConfigError(f"{source}: laser.range_min_m must be below laser.range_max_m")
+    if cfg.robot.v_min > cfg.robot.v_max:
+        raise ConfigError(f"{source}: robot.v_min must not exceed robot.v_max")
+    if cfg.robot.physics_dt_s > cfg.robot.control_dt_s:
+        raise ConfigError(f"{source}: robot.physics_dt_s must not exceed robot.control_dt_s")
     for name in ("sac", "ddpg"):
         if not getattr(cfg, name).hidden or min(getattr(cfg, name).hidden) < 1:
             raise ConfigError(f"{source}: {name}.hidden needs at least one positive width")

@@ -9,14 +9,14 @@ pushes back on the publishers: nothing is dropped). Per sample:
   message's own ``sent_time_ns`` / ``time_ns`` (else the Zenoh timestamp, else receive
   time), all Unix ns; an undecodable payload is recorded anyway and counted;
 - with ``recorder.foxglove`` Foxglove JSON channels are derived (see
-  :mod:`protocol.mcap_log.foxglove`): ``/actor<id>/pose`` / ``tf`` / ``scan`` from the
+  :mod:`recorder.foxglove`): ``/actor<id>/pose`` / ``tf`` / ``scan`` from the
   ``pose`` / ``ranges_m`` columns of each TransitionBatch (at most ``viz_hz`` rows per
   second per actor; log time = the row's estimated wall time), ``/actor<id>/camera``
   from camera frames, ``/episodes`` and ``/metrics/<component>``.
 
 Camera frames: the depth service is queried (``depth/infer``), and a subscriber never
 sees queries, so an actor that wants its camera recorded puts a DepthRequest on
-``zenav/<run>/camera/<actor_id>`` (:func:`camera_key` / :func:`camera_publisher`) every
+``zenav/<run>/camera/<actor_id>`` (``Keys.camera``) every
 ``recorder.camera_every`` env steps; the recorder stores it raw and as a JPEG / PNG
 ``foxglove.CompressedImage``.
 
@@ -32,7 +32,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
 import signal
 import threading
 import time
@@ -44,17 +43,17 @@ from typing import Any
 import zenoh
 
 from protocol.codec import ProtocolError
-from protocol.config import RunConfig, config_from_toml
+from deploy.runtime.config import RunConfig, config_from_toml
 from protocol.keys import Keys
-from protocol.mcap_log import foxglove as fg
-from protocol.mcap_log.schemas import (
+from recorder import foxglove as fg
+from recorder.schemas import (
     EPISODE_JSON_SCHEMA, METRICS_JSON_SCHEMA, json_schema, message_schemas,
 )
-from protocol.mcap_log.writer import RECORDER_METADATA, LogWriter, WriteStats
+from recorder.writer import RECORDER_METADATA, LogWriter, WriteStats
 from protocol.messages import (
     DepthRequest, EpisodeStats, Message, Metrics, TransitionBatch, decode,
 )
-from protocol.session import declare_alive, declare_publisher, open_session, stop_on_signals
+from deploy.runtime.session import declare_alive, open_session, stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -69,28 +68,13 @@ _KIND_SCHEMA = {"transitions": "transitions", "episodes": "episode", "metrics": 
 """Message TYPE expected on each key kind, which fixes the schema of its channel."""
 
 
-def camera_key(keys: Keys, actor_id: int) -> str:
-    """``zenav/<run>/camera/<actor_id>``: where an actor may put DepthRequest frames
-    for the recorder (not part of the learner's traffic)."""
-    if isinstance(actor_id, bool) or not isinstance(actor_id, int) or actor_id < 0:
-        raise ValueError(f"actor id must be a non-negative int, got {actor_id!r}")
-    return f"{keys.prefix}/camera/{actor_id}"
-
-
-def camera_publisher(session: zenoh.Session, keys: Keys, actor_id: int) -> zenoh.Publisher:
-    """Publisher of an actor's recorded camera frames: reliable, DROP, low priority
-    (a recording aid must never slow the actor)."""
-    return declare_publisher(session, camera_key(keys, actor_id), "metrics")
-
-
 def key_kind(keys: Keys, key: str) -> tuple[str, Any]:
-    """``(kind, id)`` as :meth:`Keys.parse`, plus ``("camera", actor_id)``; keys of no
-    known layout give ``("other", None)``."""
+    """``(kind, id)`` as :meth:`Keys.parse`; keys of no known layout give
+    ``("other", None)`` (recorded raw all the same)."""
     try:
         return keys.parse(key)
     except ProtocolError:
-        m = re.fullmatch(re.escape(keys.prefix) + r"/camera/(0|[1-9][0-9]{0,17})", key)
-        return ("camera", int(m.group(1))) if m else ("other", None)
+        return "other", None
 
 
 def message_time_ns(msg: Message) -> int | None:
@@ -137,7 +121,7 @@ class Recorder:
         self._thread: threading.Thread | None = None
         self._subscriber: zenoh.Subscriber | None = None
         self._writer: LogWriter | None = None
-        self._scan = fg.ScanGeometry.from_env(cfg.env)
+        self._scan = fg.ScanGeometry.from_config(cfg)
         self._prev_sent: dict[int, tuple[int, int]] = {}  # actor -> (seq, sent_time_ns)
         self._last_viz: dict[int, int] = {}  # actor -> row time (ns) last drawn
         self.stats = RecordStats()
