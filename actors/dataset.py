@@ -38,7 +38,8 @@ import numpy as np
 from rich.progress import Progress
 
 from actors.layouts import random_scenario
-from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
+from actors.scenario import START_CLEARANCE_M, Scenario
+from actors.scenario_reader import load_scenario
 from actors.sensors import CAMERA_FAR_M
 from actors.sim import NavWorld
 from protocol.config import RunConfig

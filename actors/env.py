@@ -55,7 +55,8 @@ from gymnasium import spaces
 
 from actors.layouts import Reachable, room_layout
 from actors.robot import body_outline
-from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
+from actors.scenario import START_CLEARANCE_M, Scenario
+from actors.scenario_reader import load_scenario
 from actors.scan_memory import ScanMemory
 from actors.sensors import DepthBackend, OracleDepth
 from actors.sim import NavWorld

@@ -173,7 +173,8 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
 
     shortest = None  # the grid planner's route (a fixed world only)
     if world not in VALIDATION_WORLDS:
-        from actors.scenario import load_scenario, shortest_route_m
+        from actors.route_planner import shortest_route_m
+        from actors.scenario_reader import load_scenario
 
         shortest = float(sum(shortest_route_m(load_scenario(world))))
     return {
@@ -200,7 +201,7 @@ def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.scenario import load_scenario
+    from actors.scenario_reader import load_scenario
     from actors.world_cli import draw_map
 
     colours = plt.cm.tab10(np.arange(len(results)) % 10)

@@ -23,18 +23,9 @@ from typing import Any
 import numpy as np
 
 from actors.robot import BODY_HALF_WIDTH_M
-from actors.scenario import (
-    DESTINATION_CLEARANCE_M,
-    PATH_CLEARANCE_M,
-    START_CLEARANCE_M,
-    Scenario,
-    cell_of,
-    free_grid,
-    leg_blocked,
-    parse_scenario,
-    path_length_field,
-    reachable,
-)
+from actors.route_planner import cell_of, free_grid, leg_blocked, path_length_field, reachable
+from actors.scenario import DESTINATION_CLEARANCE_M, PATH_CLEARANCE_M, START_CLEARANCE_M, Scenario
+from actors.scenario_reader import parse_scenario
 from actors.textures import TEXTURE_NAMES
 
 # Room layouts: doors at least this wide (m; the Burger is 0.178 m wide, eval doors are
@@ -190,7 +181,7 @@ def room_route(rng: np.random.Generator, destinations: int = 6, name: str = "roo
     ``offices=True`` draws routes built like eval1 and eval2 instead: always three
     rooms (both partitions of :func:`_room_data`), 3-8 pieces of furniture, and every
     leg OFFICE_LEG_M long with its straight line blocked by a wall or furniture
-    (:func:`actors.scenario.leg_blocked`), so that each destination needs a detour, but
+    (:func:`actors.route_planner.leg_blocked`), so that each destination needs a detour, but
     one of at most OFFICE_DETOUR_MAX times the straight line (no trips round the house).
     """
     kind = "office" if offices else "office-like"

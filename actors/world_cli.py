@@ -105,7 +105,7 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.scenario import load_scenario
+    from actors.scenario_reader import load_scenario
     from actors.sim import NavWorld
 
     cfg = load_config(config, overrides or []).env

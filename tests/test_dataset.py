@@ -9,7 +9,8 @@ import pytest
 from actors.dataset import (EVAL_WORLDS, NEAR_CLEARANCE_M, dataset_meta, load_dataset,
                             random_scenario, render_depth_dataset, sample_poses, save_dataset,
                             training_worlds)
-from actors.scenario import START_CLEARANCE_M, Scenario, load_scenario
+from actors.scenario import START_CLEARANCE_M, Scenario
+from actors.scenario_reader import load_scenario
 from actors.sim import NavWorld
 from protocol.camera import depth_to_ranges
 from protocol.config import RunConfig, load_config

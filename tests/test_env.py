@@ -13,7 +13,7 @@ import pytest
 import actors  # noqa: F401  (registers zenav/Nav-v0)
 from actors.env import GOAL_DISTANCE_SCALE_M, NavEnv
 from actors.robot import BODY_HALF_WIDTH_M, BODY_X_M, body_outline
-from actors.scenario import cell_of, free_grid
+from actors.route_planner import cell_of, free_grid
 from protocol.config import ConfigError, load_config
 
 FORWARD, STOP = np.array([1.0, 0.0], np.float32), np.array([-1.0, 0.0], np.float32)

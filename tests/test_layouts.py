@@ -7,7 +7,7 @@ import pytest
 
 from actors.env import NavEnv
 from actors.layouts import ROOM_START_CLEARANCE_M, Reachable, room_layout
-from actors.scenario import free_grid
+from actors.route_planner import free_grid
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -27,7 +27,7 @@ def test_room_layouts_are_valid_and_connected(seed):
 
 
 def test_reachable_excludes_a_closed_room():
-    from actors.scenario import parse_scenario
+    from actors.scenario_reader import parse_scenario
     data = {"name": "closed", "arena": {"size_m": [6.0, 4.0]},
             "start": {"x": -2.0, "y": 0.0},
             "goal_region": {"x": [-3.0, 3.0], "y": [-2.0, 2.0]},
@@ -100,7 +100,7 @@ def test_office_validation_routes_are_built_like_the_evaluation_offices():
     from actors.evaluate import validation_route
     from actors.layouts import OFFICE_DETOUR_MAX, OFFICE_LEG_M
     from actors.robot import BODY_HALF_WIDTH_M
-    from actors.scenario import leg_blocked, shortest_path_m
+    from actors.route_planner import leg_blocked, shortest_path_m
 
     assert validation_route(3, "offices") == validation_route(3, "offices")
     assert validation_route(3, "offices") != validation_route(3, "rooms")

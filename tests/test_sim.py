@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from actors.robot import CAMERA_MOUNT_M, LASER_MOUNT_M, BODY_X_M
-from actors.scenario import parse_scenario
+from actors.scenario_reader import parse_scenario
 from actors.sim import NavWorld
 from protocol.camera import beam_angles
 from protocol.config import RunConfig

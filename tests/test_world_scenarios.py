@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.scenario import (BUILTIN_WORLDS, DESTINATION_CLEARANCE_M, ScenarioError, cell_of,
-                             free_grid, leg_blocked, load_scenario, reachable,
-                             shortest_path_m, shortest_route_m)
+from actors.route_planner import (cell_of, free_grid, leg_blocked, reachable, shortest_path_m,
+                                  shortest_route_m)
+from actors.scenario import DESTINATION_CLEARANCE_M, ScenarioError
+from actors.scenario_reader import BUILTIN_WORLDS, load_scenario
 from actors.robot import BODY_HALF_WIDTH_M
 
 GOOD = """

@@ -137,7 +137,7 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.scenario import load_scenario
+    from actors.scenario_reader import load_scenario
     from actors.world_cli import draw_map
     from depth_service.model import predict_depth
     from protocol.camera import beam_angles
