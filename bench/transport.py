@@ -6,17 +6,15 @@ stand-in putting TransitionBatch messages with the transitions QoS: reliable, BL
 and this process, the receiver. Each round runs three phases, each on its own key so that
 no sample of one phase leaks into another:
 
-- ``bare``: the publisher encodes every batch (fresh seq and time, as an actor does);
-  the subscriber callback copies the payload out of Zenoh (``sample.payload.to_bytes()``)
-  and counts it. The reference the target is stated against.
+- ``bare``: the publisher encodes every batch (fresh seq and time, as an actor does, with
+  the recorder's ``pose`` and ``ranges_m`` columns an actor sends too); the subscriber
+  callback copies the payload out of Zenoh (``sample.payload.to_bytes()``) and counts
+  it. The reference the target is stated against.
 - ``zenav``: the same payload stream into the learner's own ingest,
-  ``learner.ingest.Ingest.ingest(key, payload)``: key check, decoding with the full
-  validation of ``decode_transitions`` (through ``protocol.messages.TransitionsDecoder``:
-  a batch whose bytes match the layout learnt from an earlier validated batch of the same
-  actor has only its varying values checked), per-actor sequence accounting,
-  ``ReplayBuffer.add_batch`` into the preallocated ring (learner/replay.py), one insert
-  per message. ``decoder_layout_batches`` / ``decoder_full_path_batches`` say how many
-  batches took each way.
+  ``learner.ingest.Ingest.ingest(key, payload)``: key check, ``decode_transitions`` (the
+  one decode path: every field of every batch validated), per-actor sequence
+  accounting, ``ReplayBuffer.add_batch`` into the preallocated ring (learner/replay.py),
+  one insert per message.
 - ``ceiling``: the publisher puts one pre-encoded payload over and over (no encoding);
   bare callback. The transport's own ceiling in Python, for context.
 
@@ -43,7 +41,7 @@ from protocol.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch
 
-OBS_DIM, ACT_DIM = 14, 2  # the paper's state and action
+OBS_DIM, ACT_DIM, N_RANGES = 14, 2, 10  # the paper's state, action and laser beams
 
 
 def _config(endpoint: str, mode: str) -> RunConfig:
@@ -76,7 +74,9 @@ def _publisher(endpoint: str, mode: str, batch_size: int, control: mp.Queue,
         actor_id=0, seq=0, first_step=0, policy_version=np.arange(n), obs=obs[:-1],
         action=rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32),
         reward=rng.standard_normal(n, dtype=np.float32), next_obs=obs[1:],
-        terminated=rng.random(n) < 0.01, truncated=np.zeros(n, bool))
+        terminated=rng.random(n) < 0.01, truncated=np.zeros(n, bool),
+        pose=rng.standard_normal((n, 3), dtype=np.float32),
+        ranges_m=rng.uniform(0.1, 3.5, (n, N_RANGES)).astype(np.float32))
     while (msg := control.get())[0] == "go":
         _, actor_id, n_batches, fresh = msg
         pub = transitions_publisher(session, Keys(cfg.run.name), actor_id)
@@ -212,8 +212,6 @@ def main() -> int:
         "transitions_sent": args.rounds * args.batches * args.batch_size,
         "transitions_received": totals["transitions_received"],
         "transitions_rejected": totals["transitions_rejected"],
-        "decoder_layout_batches": ingest.decoder.hits,
-        "decoder_full_path_batches": ingest.decoder.misses,
         "sequence_gaps": totals["sequence_gaps"],
         "rounds_transitions_per_s": {k: [round(x) for x in v] for k, v in rates.items()},
         "ingest": "learner.ingest.Ingest into learner.replay.ReplayBuffer",

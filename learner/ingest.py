@@ -23,16 +23,9 @@ import numpy as np
 
 from learner.replay import ReplayBuffer, ReplayError
 from protocol.keys import Keys
-from protocol.messages import (
-    NO_POLICY,
-    RECORDER_COLUMNS,
-    ProtocolError,
-    TransitionsDecoder,
-)
+from protocol.messages import NO_POLICY, ProtocolError, decode_transitions
 
 log = logging.getLogger("zenav.learner")
-
-RECORDER_ONLY = RECORDER_COLUMNS  # batch columns for the recorder, unread here
 
 LAG_FOLD_BATCHES = 256
 """Batches whose policy versions wait to be folded into the policy-lag sums at once."""
@@ -96,7 +89,6 @@ class Ingest:
         self._lag_rows = 0
         self._lag_pending: list[tuple[int, np.ndarray]] = []  # (updates, versions) per batch
         self._parsed_keys: dict[str, tuple] = {}  # key expression -> Keys.parse result
-        self.decoder = TransitionsDecoder(omit=RECORDER_ONLY)  # decode_transitions, faster
 
     def reject(self, actor_id: int | None, reason: str, detail: str) -> None:
         self.rejected += 1
@@ -123,7 +115,7 @@ class Ingest:
                 self._parsed_keys[key] = parsed
         kind, key_id = parsed
         try:
-            msg = self.decoder.decode(payload, key)
+            msg = decode_transitions(payload)
         except ProtocolError as exc:
             self.reject(key_id, "malformed", str(exc))
             return 0

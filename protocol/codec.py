@@ -39,6 +39,7 @@ DTYPES: frozenset[str] = frozenset({
 })
 """Dtypes an array may have on the wire (numpy ``dtype.str``; ``|`` = single byte)."""
 
+_NP_DTYPES = {code: np.dtype(code) for code in DTYPES}
 _ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
 
 NAME_PATTERN = r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}"
@@ -91,9 +92,9 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
 
 def decode_array(where: str, obj: Any, dtype: str | None = None, ndim: int | None = None
                  ) -> np.ndarray:
-    """Read-only array from its wire map; checks keys, dtype (``dtype`` if given, else
-    the allow-list), ``ndim`` and that the byte count matches the shape exactly; values
-    are :func:`check_values`' job. This is the receive hot path: plain-Python checks."""
+    """Read-only array from its wire map, a view of its ``data`` bin (no copy); checks
+    keys, dtype (``dtype`` if given, else the allow-list), ``ndim`` and that the byte
+    count matches the shape exactly; values are :func:`check_values`' job."""
     try:
         dt, shape, data = obj["dtype"], obj["shape"], obj["data"]
         if len(obj) != 3:
@@ -102,11 +103,13 @@ def decode_array(where: str, obj: Any, dtype: str | None = None, ndim: int | Non
         got = sorted(map(str, obj)) if isinstance(obj, dict) else type(obj).__name__
         raise ProtocolError(f"{where}: expected an array map with keys "
                             f"{sorted(_ARRAY_KEYS)}, got {short(got)}") from None
-    if dtype is not None and dt != dtype:
+    if dtype is None:
+        if dt.__class__ is not str or dt not in DTYPES:
+            raise ProtocolError(f"{where}: dtype {short(dt)} is not one of "
+                                f"{sorted(DTYPES)}")
+    elif dt != dtype:  # (a dtype that a field fixes is one of DTYPES)
         raise ProtocolError(f"{where}: dtype must be {dtype!r}, got {short(dt)}")
-    if type(dt) is not str or dt not in DTYPES:
-        raise ProtocolError(f"{where}: dtype {short(dt)} is not one of {sorted(DTYPES)}")
-    if type(shape) is not list or len(shape) > MAX_NDIM:
+    if shape.__class__ is not list or len(shape) > MAX_NDIM:
         raise ProtocolError(f"{where}: shape must be a list of <= {MAX_NDIM} ints, got "
                             f"{short(shape)}")
     if ndim is not None and len(shape) != ndim:
@@ -114,19 +117,20 @@ def decode_array(where: str, obj: Any, dtype: str | None = None, ndim: int | Non
                             f"{short(shape)}")
     count = extent = 1  # extent: zero dims count as 1, so numpy can always build it
     for s in shape:
-        if type(s) is not int or s < 0:
+        if s.__class__ is not int or s < 0:
             raise ProtocolError(f"{where}: shape must hold non-negative ints, got "
                                 f"{short(shape)}")
         count *= s
         extent *= s or 1
-        if extent > MAX_EXTENT:
-            raise ProtocolError(f"{where}: shape {short(shape)} is too large")
-    if type(data) is not bytes:
+    if extent > MAX_EXTENT:
+        raise ProtocolError(f"{where}: shape {short(shape)} is too large")
+    np_dtype = _NP_DTYPES[dt]
+    if data.__class__ is not bytes:
         raise ProtocolError(f"{where}: data must be msgpack bin, got {type(data).__name__}")
-    if len(data) != count * int(dt[2:]):
+    if len(data) != count * np_dtype.itemsize:
         raise ProtocolError(f"{where}: {len(data)} data bytes do not match shape {shape} "
-                            f"of {dt} ({count * int(dt[2:])} bytes)")
-    return np.frombuffer(data, dtype=dt).reshape(shape)
+                            f"of {dt} ({count * np_dtype.itemsize} bytes)")
+    return np.frombuffer(data, np_dtype).reshape(tuple(shape))
 
 
 def check_array(where: str, value: Any, dtype: str, ndim: int) -> np.ndarray:

@@ -6,15 +6,13 @@ arrays use the map of :func:`protocol.codec.encode_array`. Constructing a messag
 checks it (a sender cannot publish what a receiver would reject), decoding checks the
 wire layout and then constructs, so both paths share one set of rules. Every failure
 is a :class:`ProtocolError` naming ``<type>.<field>``. Decoded arrays are read-only
-views of the payload (a transitions batch: of one copy of its float columns); copy them
-to modify. ``protocol/MESSAGES.md`` is the spec.
+views of the payload; copy them to modify. ``protocol/MESSAGES.md`` is the spec.
 
-Transition batches, the stream the learner ingests, have two fast paths that accept
-exactly what the generic rules accept, with fewer steps: :func:`_transitions_fast` on
-the unpacked map, and :class:`TransitionsDecoder`, which learns each actor's byte
-layout from a validated batch and then checks only what varies. Whatever a fast path
-does not accept goes through the generic path, which rejects it and names the field
-(``tests/test_codec.py`` checks that the paths agree).
+Decoding is one path for every type, transitions included: :func:`protocol.codec.unpack`
+the payload, check ``v`` and ``type``, :meth:`Message.from_wire` (exact fields, each
+array map read as a numpy view of its msgpack bin), then the constructor's checks
+(shapes, ranges, finite floats, bools 0 / 1). A batch of 64 transitions decodes in
+~60 us on one core (~1 M transitions/s), far above what a learner consumes.
 
 Usage::
 
@@ -28,14 +26,11 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
-import operator
 import re
-import struct
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Self, TypeVar
 
-import msgpack
 import numpy as np
 
 from protocol.codec import (
@@ -48,7 +43,6 @@ from protocol.codec import (
     PROTOCOL_VERSION,
     ProtocolError,
     all_finite,
-    bool_bytes_ok,
     check_array,
     check_float,
     check_int,
@@ -69,9 +63,6 @@ MAX_DIM = 4096
 """Most entries of one observation, action, range vector or disparity row."""
 MAX_IMAGE_SIDE = 4096
 """Largest camera frame height or width, pixels (``env.camera_*`` have the same max)."""
-
-RECORDER_COLUMNS = ("pose", "ranges_m")
-"""The optional columns of transitions: for the recorder, the learner omits them."""
 
 NO_POLICY = -1
 """``policy_version`` of transitions taken before any PolicyWeights arrived (random)."""
@@ -137,9 +128,11 @@ class Message:
         """Coerce and check every array field; returns the named dimensions' sizes.
 
         Arrays that already have the exact dtype and ndim (all decoded ones) are not
-        copied; float arrays must be finite, bool arrays hold only bytes 0 / 1. This runs
-        on every received message: keep it to plain comparisons and one numpy pass."""
+        copied; float arrays must be finite (one numpy pass over all of them: most of a
+        transitions batch), bool arrays hold only bytes 0 / 1. This runs on every
+        received message: keep it to plain comparisons and few numpy calls."""
         dims: dict[str, int] = {}
+        floats: list[tuple[_ArrayField, np.ndarray]] = []
         for f in self._layout().arrays:
             a = getattr(self, f.name)
             if a is None and f.name in self.OPTIONAL:
@@ -160,6 +153,13 @@ class Message:
                         raise ProtocolError(f"{f.where}: {sym} = {size} is outside "
                                             f"[{lo}, {hi}]")
                     dims[sym] = size
+            if f.dtype.kind == "f":
+                floats.append((f, a))
+            else:
+                check_values(f.where, a)
+        if len(floats) > 1 and all_finite(np.concatenate([a.ravel() for _, a in floats])):
+            return dims
+        for f, a in floats:  # one array, or a NaN / Inf somewhere: name its field
             check_values(f.where, a)
         return dims
 
@@ -267,14 +267,6 @@ class TransitionBatch(Message):
         _min_at_least(self, "policy_version", NO_POLICY)
         _min_at_least(self, "ranges_m", 0.0)
 
-    @classmethod
-    def from_wire(cls, wire: dict[str, Any]) -> TransitionBatch:
-        """The receive hot path: :func:`_transitions_fast` accepts a valid batch with
-        plain comparisons and one numpy pass per check; anything it does not accept
-        takes the generic path, which rejects it and names the field."""
-        msg = _transitions_fast(wire)
-        return msg if msg is not None else super().from_wire(wire)
-
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
@@ -285,137 +277,6 @@ class TransitionBatch(Message):
     @property
     def act_dim(self) -> int:
         return int(self.action.shape[1])
-
-
-_F4, _I8, _B1 = np.dtype("<f4"), np.dtype("<i8"), np.dtype("|b1")
-_TB_REQUIRED = TransitionBatch._layout().required
-_TB_KEYS = _TB_REQUIRED | TransitionBatch.OPTIONAL
-
-
-def _raw_array(obj: Any, code: str, itemsize: int, ndim: int
-               ) -> tuple[list[int], bytes] | None:
-    """``(shape, data)`` of an array wire map of dtype ``code`` with ``ndim`` dimensions,
-    each an int >= 1, and exactly ``prod(shape) * itemsize`` data bytes; None otherwise."""
-    if obj.__class__ is not dict or len(obj) != 3:
-        return None
-    shape, data = obj.get("shape"), obj.get("data")
-    if (obj.get("dtype") != code or shape.__class__ is not list or len(shape) != ndim
-            or data.__class__ is not bytes):
-        return None
-    size = itemsize
-    for s in shape:
-        if s.__class__ is not int or s < 1:
-            return None
-        size *= s
-    return (shape, data) if len(data) == size else None
-
-
-_TB_DTYPES = ("<f4", "<f4", "<f4", "<f4", "|b1", "|b1", "<i8")
-"""Wire dtypes of obs, next_obs, action, reward, terminated, truncated, policy_version."""
-
-
-def _transitions_fast(wire: dict[str, Any]) -> TransitionBatch | None:
-    """A :class:`TransitionBatch` from a wire map (``v`` and ``type`` checked) that
-    satisfies every rule of the generic path (``from_wire`` + ``__post_init__``), or None
-    when anything differs; None never means valid, the generic path then decides.
-
-    Same rules, fewer steps: the fields are matched against the one layout this type has
-    (no symbolic shapes, no per-field calls), the four float columns are tested for
-    NaN / Inf in one pass over their bytes joined, the bool columns and the sign of the
-    policy versions on their raw bytes, and the message is built without re-running the
-    checks of ``__post_init__``."""
-    keys = wire.keys()
-    if not (keys >= _TB_REQUIRED and keys <= _TB_KEYS):
-        return None
-    actor_id, seq, first_step, sent = (wire["actor_id"], wire["seq"], wire["first_step"],
-                                       wire["sent_time_ns"])
-    if not (actor_id.__class__ is int and seq.__class__ is int and first_step.__class__ is int
-            and sent.__class__ is int and 0 <= actor_id <= INT64_MAX
-            and 0 <= seq <= INT64_MAX and 0 <= first_step <= INT64_MAX
-            and 0 <= sent <= INT64_MAX):
-        return None
-    # The seven array maps: dicts of exactly dtype, shape and data, of the right dtypes.
-    o, x, a, r, t, u, p = (wire["obs"], wire["next_obs"], wire["action"], wire["reward"],
-                           wire["terminated"], wire["truncated"], wire["policy_version"])
-    if not (o.__class__ is x.__class__ is a.__class__ is r.__class__ is t.__class__
-            is u.__class__ is p.__class__ is dict
-            and len(o) == len(x) == len(a) == len(r) == len(t) == len(u) == len(p) == 3
-            and (o.get("dtype"), x.get("dtype"), a.get("dtype"), r.get("dtype"),
-                 t.get("dtype"), u.get("dtype"), p.get("dtype")) == _TB_DTYPES):
-        return None
-    # Shapes: (N, obs_dim) twice, (N, act_dim), (N,) four times; every entry an int
-    # (not a bool, not a float that equals one) within its limits.
-    o_s, x_s, a_s = o.get("shape"), x.get("shape"), a.get("shape")
-    r_s, t_s, u_s, p_s = r.get("shape"), t.get("shape"), u.get("shape"), p.get("shape")
-    if not (o_s.__class__ is x_s.__class__ is a_s.__class__ is r_s.__class__ is t_s.__class__
-            is u_s.__class__ is p_s.__class__ is list
-            and len(o_s) == len(x_s) == len(a_s) == 2
-            and len(r_s) == len(t_s) == len(u_s) == len(p_s) == 1):
-        return None
-    n, obs_dim = o_s
-    act_dim = a_s[1]
-    if not (n.__class__ is int and obs_dim.__class__ is int and act_dim.__class__ is int
-            and 1 <= n <= MAX_ROWS and 1 <= obs_dim <= MAX_DIM and 1 <= act_dim <= MAX_DIM
-            and x_s[0].__class__ is x_s[1].__class__ is a_s[0].__class__ is r_s[0].__class__
-            is t_s[0].__class__ is u_s[0].__class__ is p_s[0].__class__ is int
-            and x_s == o_s and a_s[0] == r_s[0] == t_s[0] == u_s[0] == p_s[0] == n):
-        return None
-    # Data: bin of exactly the bytes the shape needs.
-    ob, xb, ab, rb = o.get("data"), x.get("data"), a.get("data"), r.get("data")
-    tb, ub, pb = t.get("data"), u.get("data"), p.get("data")
-    k_obs, k_act = n * obs_dim, n * act_dim
-    if not (ob.__class__ is xb.__class__ is ab.__class__ is rb.__class__ is tb.__class__
-            is ub.__class__ is pb.__class__ is bytes
-            and len(ob) == len(xb) == 4 * k_obs and len(ab) == 4 * k_act
-            and len(rb) == 4 * n and len(tb) == len(ub) == n and len(pb) == 8 * n):
-        return None
-    pose = wire.get("pose")
-    if pose is not None:
-        if (raw := _raw_array(pose, "<f4", 4, 2)) is None or raw[0] != [n, 3]:
-            return None
-        pose = np.frombuffer(raw[1], _F4)
-        if not all_finite(pose):
-            return None
-        pose = pose.reshape(n, 3)
-    ranges = wire.get("ranges_m")
-    if ranges is not None:
-        if ((raw := _raw_array(ranges, "<f4", 4, 2)) is None or raw[0][0] != n
-                or raw[0][1] > MAX_DIM):
-            return None
-        ranges = np.frombuffer(raw[1], _F4)
-        if not all_finite(ranges) or ranges.min() < 0.0:
-            return None
-        ranges = ranges.reshape(raw[0])
-    return _batch_from_columns(actor_id, seq, first_step, sent, pb, ob, ab, rb, xb, tb, ub,
-                               n, obs_dim, act_dim, pose, ranges)
-
-
-def _batch_from_columns(actor_id: int, seq: int, first_step: int, sent: int, pv: bytes,
-                        o: bytes, a: bytes, r: bytes, x: bytes, t: bytes, u: bytes, n: int,
-                        obs_dim: int, act_dim: int, pose: np.ndarray | None = None,
-                        ranges: np.ndarray | None = None) -> TransitionBatch | None:
-    """The batch built on the columns' raw data (sizes already checked) without copying
-    them but once, or None when a value fails: floats finite, bools 0 / 1, policy
-    versions >= NO_POLICY (-1). A version is negative iff its last (most significant)
-    byte is >= 0x80: only when one is, the exact min runs. Both fast decode paths."""
-    floats = np.frombuffer(b"".join((o, a, r, x)), _F4)  # one copy, one check
-    flags = t + u
-    if not (all_finite(floats) and bool_bytes_ok(flags)):
-        return None
-    versions = np.frombuffer(pv, _I8)
-    if not pv[7::8].isascii() and versions.min() < NO_POLICY:
-        return None
-    bools = np.frombuffer(flags, _B1)
-    k_obs = n * obs_dim
-    k_rew = k_obs + n * act_dim
-    msg = object.__new__(TransitionBatch)
-    msg.__dict__ = {
-        "actor_id": actor_id, "seq": seq, "first_step": first_step,
-        "policy_version": versions, "obs": floats[:k_obs].reshape(n, obs_dim),
-        "action": floats[k_obs:k_rew].reshape(n, act_dim), "reward": floats[k_rew:k_rew + n],
-        "next_obs": floats[k_rew + n:].reshape(n, obs_dim), "terminated": bools[:n],
-        "truncated": bools[n:], "sent_time_ns": sent, "pose": pose, "ranges_m": ranges}
-    return msg
 
 
 @dataclass(eq=False)
@@ -646,192 +507,9 @@ def _decode_as(cls: type[M], payload: bytes | bytearray | memoryview, max_bytes:
 
 
 def decode_transitions(payload: bytes | bytearray | memoryview,
-                       max_bytes: int = MAX_PAYLOAD_BYTES, omit: tuple[str, ...] = ()
-                       ) -> TransitionBatch:
-    """A :class:`TransitionBatch` (any other message type is a ProtocolError).
-
-    ``omit`` names optional columns (``pose``, ``ranges_m``) the caller does not use:
-    they are dropped unread (None in the result), which saves their validation (the
-    learner's ingest hot path; the recorder reads them)."""
-    if not omit:
-        return _decode_as(TransitionBatch, payload, max_bytes)
-    if omit != RECORDER_COLUMNS and not TransitionBatch.OPTIONAL.issuperset(omit):
-        raise ValueError(f"omit: {sorted(set(omit) - TransitionBatch.OPTIONAL)} are not "
-                         f"optional columns of transitions")
-    wire = unpack(payload, max_bytes)
-    if _message_class(wire) is not TransitionBatch:
-        return _decode_as(TransitionBatch, payload, max_bytes)  # raises the usual error
-    for name in omit:
-        wire.pop(name, None)
-    return TransitionBatch.from_wire(wire)
-
-
-_VARYING_INTS = ("seq", "first_step", "sent_time_ns")
-"""The int fields of transitions that change from one batch of an actor to the next."""
-_UINT_SIZES = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
-"""msgpack uint8 / 16 / 32 / 64 markers -> bytes of big-endian value that follow."""
-_UINT_FORMATS = {1: "B", 2: "H", 4: "I", 8: "Q"}
-"""Bytes of a big-endian uint -> its struct format (with ">")."""
-
-
-@dataclass(frozen=True, slots=True)
-class _BatchLayout:
-    """The exact bytes of one actor's batches but for their varying parts, learnt from a
-    payload that passed every check. A payload has this layout iff it is ``split.size``
-    bytes of ``pieces[0]``, slot 0, ``pieces[1]``, slot 1, ..., ``pieces[-1]`` (every fixed
-    byte the same): ``split`` unpacks exactly that sequence, the slots as the big-endian
-    uints seq, first_step, sent_time_ns (``ints``: their slot indices; ``fixints``: the
-    indices of those written as a positive fixint, the byte itself) and as the bin data
-    of the columns (``columns``: the slot indices of policy_version, obs, action, reward,
-    next_obs, terminated, truncated; any other slot: data of an omitted column).
-    ``n, obs_dim, act_dim``: the shapes; ``actor_id``: the one value such payloads have."""
-
-    split: struct.Struct
-    pieces: tuple[bytes, ...]
-    ints: operator.itemgetter
-    fixints: tuple[int, ...]
-    columns: operator.itemgetter
-    actor_id: int
-    n: int
-    obs_dim: int
-    act_dim: int
-
-
-class TransitionsDecoder:
-    """``decode_transitions(payload, max_bytes, omit)`` for the stream of batches of a
-    few actors, faster: the learner's ingest hot path.
-
-    Each actor's encoder writes every batch with the same bytes but for the varying
-    values (seq, first_step, sent_time_ns, the columns' data). From a payload that
-    passed every check, the decoder learns that layout: the bytes fixed, and where the
-    varying values sit. A payload of the same length that holds exactly those fixed
-    bytes has the same msgpack structure (keys, types, dtypes, shapes, sizes, map and
-    bin headers), so only what varies is checked: the ints (<= int64), floats finite,
-    bools 0 / 1, policy versions >= -1. Anything else (another length, any fixed byte
-    different, any check failing) takes the full path, which rejects it and names the
-    field. The omitted columns are dropped unread on both paths; a batch carrying a
-    non-omitted optional column always takes the full path.
-
-    ``stream`` (any hashable, e.g. the key expression) says whose batch it is, so that
-    only that stream's layouts are tried; at most ``max_layouts`` layouts are kept (then
-    all are forgotten). Not thread-safe: one decoder per receiving loop."""
-
-    def __init__(self, omit: tuple[str, ...] = RECORDER_COLUMNS,
-                 max_bytes: int = MAX_PAYLOAD_BYTES, max_layouts: int = 1024) -> None:
-        if not TransitionBatch.OPTIONAL.issuperset(omit):
-            raise ValueError(f"omit: {sorted(set(omit) - TransitionBatch.OPTIONAL)} are "
-                             f"not optional columns of transitions")
-        self.omit, self.max_bytes, self.max_layouts = tuple(omit), max_bytes, max_layouts
-        self._layouts: dict[tuple[Any, int], list[_BatchLayout]] = {}  # (stream, size)
-        self._count = 0
-        self.hits = self.misses = 0  # batches decoded through a layout / the full path
-
-    def decode(self, payload: bytes | bytearray | memoryview, stream: Any = None
-               ) -> TransitionBatch:
-        """The batch in ``payload``; raises ProtocolError exactly as decode_transitions."""
-        if payload.__class__ is bytes and (
-                layouts := self._layouts.get((stream, len(payload)))):
-            for layout in layouts:
-                msg = _match_layout(layout, payload)
-                if msg is not None:
-                    self.hits += 1
-                    return msg
-        self.misses += 1
-        wire = unpack(payload, self.max_bytes)
-        if _message_class(wire) is not TransitionBatch:
-            return _decode_as(TransitionBatch, payload, self.max_bytes)  # raises
-        learn = payload.__class__ is bytes and not any(
-            wire.get(name) is not None for name in TransitionBatch.OPTIONAL
-            if name not in self.omit)
-        order = list(wire.items()) if learn else None
-        for name in self.omit:
-            wire.pop(name, None)
-        msg = TransitionBatch.from_wire(wire)  # raises when not valid
-        if order is not None and (layout := _learn_layout(payload, order, msg)) is not None:
-            if self._count >= self.max_layouts:
-                self._layouts.clear()
-                self._count = 0
-            self._layouts.setdefault((stream, layout.split.size), []).append(layout)
-            self._count += 1
-        return msg
-
-
-def _learn_layout(payload: bytes, order: list[tuple[str, Any]], msg: TransitionBatch
-                  ) -> _BatchLayout | None:
-    """The layout of a valid payload (``order``: its unpacked map, in payload order), or
-    None when its bytes are not what re-packing the map piece by piece gives back (a
-    sender whose encoder differs from this one: its batches take the full path)."""
-    packer = msgpack.Packer(use_bin_type=True)
-    pieces: list[bytes] = []
-    slot_formats: list[str] = []  # struct format of each slot, in payload order
-    named: dict[str, int] = {}  # field -> its slot index
-    fixints: list[str] = []
-    piece, pos = bytearray(packer.pack_map_header(len(order))), 0
-
-    def cut(name: str, size: int, fmt: str) -> None:  # end the fixed piece before a slot
-        nonlocal piece, pos
-        pieces.append(bytes(piece))
-        named[name] = len(slot_formats)
-        slot_formats.append(fmt)
-        pos += len(piece) + size
-        piece = bytearray()
-
-    for key, value in order:
-        piece += packer.pack(key)
-        if key in _VARYING_INTS:
-            packed = packer.pack(value)
-            if packed[0] < 0x80:  # positive fixint: the byte is the value
-                cut(key, 1, "B")
-                fixints.append(key)
-            elif _UINT_SIZES.get(packed[0]) == len(packed) - 1:
-                piece += packed[:1]  # the uint marker is fixed, its value varies
-                cut(key, len(packed) - 1, _UINT_FORMATS[len(packed) - 1])
-            else:
-                return None
-        elif isinstance(value, dict) and key in TransitionBatch.ARRAYS:
-            piece += packer.pack_map_header(len(value))
-            for sub, item in value.items():
-                piece += packer.pack(sub)
-                if sub == "data" and isinstance(item, bytes) and item:
-                    piece += packer.pack(item)[:-len(item)]  # the bin header is fixed
-                    cut(key, len(item), f"{len(item)}s")
-                else:
-                    piece += packer.pack(item)
-        else:
-            piece += packer.pack(value)
-    pieces.append(bytes(piece))
-    pos += len(piece)
-    columns = ("policy_version", "obs", "action", "reward", "next_obs", "terminated",
-               "truncated")
-    if pos != len(payload) or not all(c in named for c in (*columns, *_VARYING_INTS)):
-        return None
-    fmt = ">" + "".join(f"{len(p)}s{f}" for p, f in zip(pieces, slot_formats))
-    layout = _BatchLayout(
-        struct.Struct(f"{fmt}{len(pieces[-1])}s"), tuple(pieces),
-        operator.itemgetter(*(named[k] for k in _VARYING_INTS)),
-        tuple(named[k] for k in fixints), operator.itemgetter(*(named[c] for c in columns)),
-        msg.actor_id, len(msg), msg.obs_dim, msg.act_dim)
-    return layout if _match_layout(layout, payload) is not None else None  # bytes agree
-
-
-def _match_layout(layout: _BatchLayout, q: bytes) -> TransitionBatch | None:
-    """The batch in ``q`` if it has ``layout`` and its varying values pass the checks."""
-    try:
-        split = layout.split.unpack(q)  # exactly layout.split.size bytes, or struct.error
-    except struct.error:
-        return None
-    if split[::2] != layout.pieces:  # every fixed byte in place
-        return None
-    slots = split[1::2]
-    seq, first_step, sent = layout.ints(slots)
-    if sent > INT64_MAX or first_step > INT64_MAX or seq > INT64_MAX:
-        return None
-    for i in layout.fixints:
-        if slots[i] >= 0x80:  # not a positive fixint: another msgpack type
-            return None
-    return _batch_from_columns(layout.actor_id, seq, first_step, sent,
-                               *layout.columns(slots), layout.n, layout.obs_dim,
-                               layout.act_dim)
+                       max_bytes: int = MAX_PAYLOAD_BYTES) -> TransitionBatch:
+    """A :class:`TransitionBatch` (any other message type is a ProtocolError)."""
+    return _decode_as(TransitionBatch, payload, max_bytes)
 
 
 def decode_weights(payload: bytes | bytearray | memoryview,
@@ -872,7 +550,6 @@ __all__ = [
     "NO_POLICY",
     "OUTCOMES",
     "PROTOCOL_VERSION",
-    "RECORDER_COLUMNS",
     "DepthReply",
     "DepthRequest",
     "EpisodeStats",
@@ -881,7 +558,6 @@ __all__ = [
     "PolicyWeights",
     "ProtocolError",
     "TransitionBatch",
-    "TransitionsDecoder",
     "decode",
     "decode_depth_reply",
     "decode_depth_request",

@@ -22,7 +22,6 @@ from protocol.messages import (
     MAX_ROWS,
     MESSAGE_TYPES,
     NO_POLICY,
-    RECORDER_COLUMNS,
     DepthReply,
     DepthRequest,
     EpisodeStats,
@@ -31,7 +30,6 @@ from protocol.messages import (
     PolicyWeights,
     ProtocolError,
     TransitionBatch,
-    TransitionsDecoder,
     decode,
     decode_depth_reply,
     decode_depth_request,
@@ -40,8 +38,6 @@ from protocol.messages import (
     decode_transitions,
     decode_weights,
 )
-from protocol.messages import _match_layout as match_layout
-from protocol.messages import _transitions_fast as transitions_fast
 
 ROOT = Path(__file__).resolve().parents[1]
 FUZZ = settings(max_examples=300, deadline=None,
@@ -459,15 +455,7 @@ def test_error_messages_stay_short_on_hostile_input():
     assert len(str(err)) < 300
 
 
-# -- the transitions fast path: it accepts exactly what the generic path accepts ----------
-
-def generic_transitions(w: dict) -> TransitionBatch | None:
-    """The generic decoder (``Message.from_wire`` + ``__post_init__``), None on rejection."""
-    try:
-        return Message.from_wire.__func__(TransitionBatch, w)
-    except ProtocolError:
-        return None
-
+# -- transitions: mutated batches are rejected, or valid by the rules of MESSAGES.md ------
 
 FLOAT_COLUMNS = ("obs", "action", "reward", "next_obs", "pose", "ranges_m")
 
@@ -535,138 +523,73 @@ def transitions_wire_mutations(draw) -> dict:
     return w
 
 
-def assert_paths_agree(w: dict) -> bool:
-    """Fast and generic path on copies of ``w``: the same verdict and the same message
-    (the fast path may only decline, never accept, what the generic path rejects)."""
-    expected = generic_transitions(msgpack.unpackb(repack(w)))
-    got = transitions_fast(msgpack.unpackb(repack(w)))
-    if expected is None:
-        assert got is None, f"the fast path accepted what the generic path rejects: {w}"
-        return False
-    assert got is not None, f"a valid batch missed the fast path: {w}"
-    assert_same(got, expected)
-    assert all(not getattr(got, f).flags.writeable for f in TransitionBatch.ARRAYS
-               if getattr(got, f) is not None)
-    return True
+def assert_valid_batch(b: TransitionBatch) -> None:
+    """The rules of MESSAGES.md for an accepted batch, checked without the codec."""
+    n = b.reward.shape[0] if b.reward.ndim == 1 else -1
+    assert 1 <= n <= MAX_ROWS
+    for name in ("actor_id", "seq", "first_step", "sent_time_ns"):
+        assert type(getattr(b, name)) is int and 0 <= getattr(b, name) < 2**63, name
+    obs_dim, act_dim = b.obs.shape[1], b.action.shape[1]
+    assert 1 <= obs_dim <= MAX_DIM and 1 <= act_dim <= MAX_DIM
+    shapes = {"obs": (n, obs_dim), "next_obs": (n, obs_dim), "action": (n, act_dim),
+              "reward": (n,), "terminated": (n,), "truncated": (n,),
+              "policy_version": (n,), "pose": (n, 3)}
+    for name, (dtype, _) in TransitionBatch.ARRAYS.items():
+        a = getattr(b, name)
+        if a is None:
+            assert name in TransitionBatch.OPTIONAL
+            continue
+        assert a.dtype.str == dtype and a.shape == shapes.get(name, a.shape), name
+        if a.dtype.kind == "f":
+            assert np.isfinite(a).all(), name
+        if a.dtype.kind == "b":
+            assert set(a.view(np.uint8).tolist()) <= {0, 1}, name
+    assert b.policy_version.min() >= NO_POLICY
+    if b.ranges_m is not None:
+        assert b.ranges_m.shape[0] == n and 1 <= b.ranges_m.shape[1] <= MAX_DIM
+        assert (b.ranges_m >= 0).all()
 
 
 @given(transitions_wire_mutations())
-@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-def test_fast_transitions_path_agrees_with_the_generic_path(w):
-    assert_paths_agree(w)
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_mutated_transitions_are_rejected_or_valid(w):
+    """NaN / Inf / negative ranges, bad bools, versions < -1, odd shapes, dtypes, keys
+    and values: rejected with ProtocolError, or accepted as a batch that keeps every rule."""
+    msg = decode_or_reject(repack(w))
+    if msg is not None:
+        assert isinstance(msg, TransitionBatch)
+        assert_valid_batch(msg)
 
 
-ODD_VALUES = [None, True, False, -2, -1, 0, 1, 3, 2**63 - 1, 2**63, 2**64 - 1, 1.0, -0.0,
-              math.nan, math.inf, "x", "<f4", b"\x00", [], [1], [3, 2], {}, {"a": 1}]
-
-
-def single_edits(w0: dict):
-    """Every one-place edit of a transitions wire map: each field replaced by each odd
-    value or dropped, the same inside each array map, each shape entry changed, a
-    NaN / Inf / negative value at each end of each float column, each bad bool byte."""
-    def edited(change):
-        w = msgpack.unpackb(repack(w0))
-        change(w)
-        return w
-    for key in sorted(w0):
-        yield edited(lambda w, k=key: w.pop(k))
-        for value in ODD_VALUES:
-            yield edited(lambda w, k=key, v=value: w.__setitem__(k, v))
-        if not isinstance(w0[key], dict):
-            continue
-        for sub in ("dtype", "shape", "data"):
-            yield edited(lambda w, k=key, s=sub: w[k].pop(s))
-            for value in [*ODD_VALUES, *sorted(codec.DTYPES)]:
-                yield edited(lambda w, k=key, s=sub, v=value: w[k].__setitem__(s, v))
-        yield edited(lambda w, k=key: w[k].__setitem__("x", 1))
-        for i in range(len(w0[key]["shape"])):
-            dim = w0[key]["shape"][i]
-            for value in (True, 0, -1, 1.0, float(dim), 2**64 - 1, None, "2"):
-                yield edited(lambda w, k=key, i=i, v=value: w[k]["shape"].__setitem__(i, v))
-            for delta in (-1, 1):
-                yield edited(lambda w, k=key, i=i, d=delta: w[k]["shape"].__setitem__(
-                    i, w[k]["shape"][i] + d))
-        yield edited(lambda w, k=key: w[k]["shape"].append(1))
-        if len(w0[key]["shape"]) == 2:  # the same element count, another shape
-            a, b = w0[key]["shape"]
-            for shape in ([b, a], [a * b, 1], [1, a * b]):
-                yield edited(lambda w, k=key, s=shape: w[k].__setitem__("shape", s))
-            item = np.dtype(w0[key]["dtype"]).itemsize  # one column more, data to match
-            yield edited(lambda w, k=key, a=a, b=b, i=item: w[k].update(
-                shape=[a, b + 1], data=bytes(a * (b + 1) * i)))
-        yield edited(lambda w, k=key: w[k].__setitem__("data", w[k]["data"][:-1]))
-        yield edited(lambda w, k=key: w[k].__setitem__("data", w[k]["data"] + b"\x00"))
-        dtype = np.dtype(w0[key]["dtype"])
-        bads = {"f": [math.nan, math.inf, -math.inf, -1.0], "b": [2, 255],
-                "i": [-2, -(2**63)]}[dtype.kind]
-        for pos in (0, -1):
-            for bad in bads:
-                def poke(w, k=key, p=pos, b=bad, dt=dtype):
-                    x = np.frombuffer(w[k]["data"], np.uint8 if dt.kind == "b" else dt).copy()
-                    x[p] = b
-                    w[k]["data"] = x.tobytes()
-                yield edited(poke)
-    for key in ("poses", "Obs", ""):
-        yield edited(lambda w, k=key: w.__setitem__(k, 1))
-
-
-def test_every_single_edit_gets_the_same_verdict_on_both_paths():
-    good = batch(3, 2, 2, pose=np.zeros((3, 3)), ranges_m=np.ones((3, 4)))
-    for base in (wire(good), wire(batch(3, 2, 2))):
-        assert assert_paths_agree(base)
-        verdicts = [assert_paths_agree(w) for w in single_edits(base)]
-        assert len(verdicts) > 500 and 0 < sum(verdicts) < len(verdicts) / 4
-
-
-@pytest.mark.parametrize("omit", [(), RECORDER_COLUMNS, ("pose",), ("ranges_m",)])
-def test_fast_path_rejects_every_bad_column_with_the_generic_error(omit):
-    """Each bad value in each column is rejected, with or without the recorder columns
-    omitted, naming the field; an omitted column is dropped unread."""
+def test_every_bad_column_is_rejected_naming_the_field():
     good = batch(4, 3, 2, pose=np.zeros((4, 3)), ranges_m=np.ones((4, 5)))
-    back = decode_transitions(good.encode(), omit=omit)
-    for name in RECORDER_COLUMNS:
-        assert (getattr(back, name) is None) == (name in omit)
-    for field in ("obs", "action", "reward", "next_obs", "pose", "ranges_m"):
+    assert_valid_batch(decode_transitions(good.encode()))
+    for field in FLOAT_COLUMNS:
         for bad in (math.nan, math.inf, -math.inf):
             w = wire(good)
             x = np.frombuffer(w[field]["data"], np.float32).copy()
             x[len(x) // 2] = bad
             w[field]["data"] = x.tobytes()
-            if field in omit:
-                assert getattr(decode_transitions(repack(w), omit=omit), field) is None
-                continue
-            with pytest.raises(ProtocolError, match=rf"transitions\.{field}: contains NaN"):
-                decode_transitions(repack(w), omit=omit)
+            rejected(repack(w), rf"transitions\.{field}: contains NaN")
     for field in ("terminated", "truncated"):
         w = wire(good)
         w[field]["data"] = b"\x00\x01\x02\x00"
-        with pytest.raises(ProtocolError, match=rf"transitions\.{field}: bool bytes"):
-            decode_transitions(repack(w), omit=omit)
+        rejected(repack(w), rf"transitions\.{field}: bool bytes")
     w = wire(good)
     w["ranges_m"]["data"] = (-np.ones(20, np.float32)).tobytes()
-    if "ranges_m" not in omit:
-        with pytest.raises(ProtocolError, match=r"transitions\.ranges_m: must be >= 0"):
-            decode_transitions(repack(w), omit=omit)
+    rejected(repack(w), r"transitions\.ranges_m: must be >= 0")
     for shape, match in [([True, 3], "non-negative ints"), ([4.0, 3], "non-negative ints"),
                          ([4, 3, 1], "expected 2 dimension"),
                          ([0, 3], "data bytes do not match"), ([2, 6], r"\(N=4, obs_dim=3\)")]:
         w = wire(good)
         w["next_obs"]["shape"] = shape
-        with pytest.raises(ProtocolError, match=match):
-            decode_transitions(repack(w), omit=omit)
-    with pytest.raises(ValueError, match="not optional columns"):
-        decode_transitions(good.encode(), omit=("obs",))
+        rejected(repack(w), match)
 
 
-def test_size_limits_hold_on_the_fast_path():
-    b = batch(MAX_ROWS, 14, 2)
-    w = msgpack.unpackb(b.encode())
-    assert_same(transitions_fast(w), b)
-    obs = np.frombuffer(w["obs"]["data"], np.float32).copy()
-    obs[-1] = math.nan
-    w["obs"]["data"] = obs.tobytes()
-    assert transitions_fast(w) is None
-    # One row or one column past a limit (consistent shapes and data otherwise).
+def test_size_limits_of_transitions():
+    """The largest batch decodes; one row or one column past a limit is rejected."""
+    big = batch(MAX_ROWS, 14, 2)
+    assert_same(decode_transitions(big.encode()), big)
     arr = codec.encode_array
     for n, obs_dim, act_dim, n_ranges, match in [
             (MAX_ROWS + 1, 1, 1, 1, r"N = 65537 is outside"),
@@ -682,199 +605,11 @@ def test_size_limits_hold_on_the_fast_path():
                  truncated=arr(np.zeros(n, bool)), policy_version=arr(np.zeros(n, np.int64)),
                  pose=arr(np.zeros((n, 3), np.float32)),
                  ranges_m=arr(np.zeros((n, n_ranges), np.float32)))
-        w = msgpack.unpackb(repack(w))
-        assert (transitions_fast(w) is None) == (match is not None)
         if match:
-            with pytest.raises(ProtocolError, match=match):
-                decode(repack(w))
+            rejected(repack(w), match)
         else:
-            assert len(decode(repack(w))) == 1
+            assert_valid_batch(decode_transitions(repack(w)))
 
-
-# -- TransitionsDecoder: learnt byte layouts, the same verdicts ----------------------------
-
-def same_verdict(decoder: TransitionsDecoder, payload, omit=RECORDER_COLUMNS) -> bool:
-    """``decoder.decode`` and ``decode_transitions`` agree: both reject, or both return
-    the same batch. True when accepted."""
-    try:
-        expected = decode_transitions(payload, omit=omit)
-    except ProtocolError:
-        expected = None
-    try:
-        got = decoder.decode(payload)
-    except ProtocolError:
-        got = None
-    assert (got is None) == (expected is None), f"verdicts differ on {bytes(payload)!r}"
-    if got is not None:
-        assert_same(got, expected)
-        assert all(not getattr(got, f).flags.writeable for f in TransitionBatch.ARRAYS
-                   if getattr(got, f) is not None)
-    return got is not None
-
-
-def layout_accepts(decoder: TransitionsDecoder, payload: bytes) -> bool:
-    """Whether one of the decoder's learnt layouts accepts ``payload`` by itself."""
-    return any(match_layout(layout, payload) is not None
-               for layout in decoder._layouts.get((None, len(payload)), ()))
-
-
-def stream(n: int = 4, obs_dim: int = 3, act_dim: int = 2, actor_id: int = 2,
-           seqs=range(3), **changes):
-    """Valid payloads of one actor, in sequence (random values, the same shapes)."""
-    rng = np.random.default_rng(actor_id)
-    for seq in seqs:
-        fields = {"actor_id": actor_id, "seq": seq, "first_step": seq * n % 2**63,
-                  "policy_version": rng.integers(NO_POLICY, 10, n),
-                  "obs": rng.standard_normal((n, obs_dim)),
-                  "action": rng.uniform(-1, 1, (n, act_dim)),
-                  "reward": rng.standard_normal(n), "next_obs": rng.standard_normal((n, obs_dim)),
-                  "terminated": rng.random(n) < 0.5, "truncated": rng.random(n) < 0.5,
-                  **changes}
-        yield TransitionBatch(**fields).encode()
-
-
-def test_decoder_learns_each_actors_layout_and_decodes_like_decode_transitions():
-    decoder = TransitionsDecoder()
-    seqs = [0, 1, 126, 127, 128, 129, 255, 256, 300, 65535, 65536, 2**32 - 1, 2**32,
-            2**63 - 1]
-    payloads = [*stream(seqs=seqs), *stream(actor_id=5, seqs=seqs),
-                *stream(seqs=range(10, 14), pose=np.zeros((4, 3))),
-                *stream(seqs=range(20, 24), pose=np.zeros((4, 3)), ranges_m=np.ones((4, 2))),
-                *stream(64, 14, 2, actor_id=9, seqs=range(5))]
-    for p in payloads:
-        assert same_verdict(decoder, p)
-    assert decoder.hits > len(payloads) // 3 and decoder.misses < len(payloads)
-    for p in payloads:  # every layout is known now: each valid batch takes it
-        assert layout_accepts(decoder, p)
-        assert same_verdict(decoder, p)
-
-
-@pytest.mark.parametrize("seqs", [[200, 201, 202], [5, 6, 7]])  # uint8 / fixint ints
-def test_decoder_layouts_accept_no_byte_the_full_path_rejects(seqs):
-    """Every byte of a learnt payload replaced by several values: the learnt layout
-    accepts only what decode_transitions accepts, and decodes it the same."""
-    decoder = TransitionsDecoder()
-    learn, *others = stream(3, 2, 2, seqs=seqs, pose=np.zeros((3, 3)))
-    assert same_verdict(decoder, learn) and decoder._count == 1
-    accepted = 0
-    for base in (learn, *others):
-        for i in range(len(base)):
-            for value in {0x00, 0x01, 0x7F, 0x80, 0xC0, 0xCC, 0xFF, base[i] ^ 0x01,
-                          base[i] ^ 0x80}:
-                q = base[:i] + bytes([value]) + base[i + 1:]
-                if layout_accepts(decoder, q):
-                    accepted += 1
-                    assert decode_transitions(q, omit=RECORDER_COLUMNS) is not None
-                same_verdict(decoder, q)
-    assert accepted > 1000  # the data bytes, the varying ints
-    for cut in (1, 7, len(learn) // 2):
-        assert not layout_accepts(decoder, learn[:-cut])
-        assert not layout_accepts(decoder, learn + learn[-cut:])
-
-
-def test_decoder_checks_the_varying_values():
-    decoder = TransitionsDecoder()
-    good = TransitionBatch(
-        actor_id=1, seq=300, first_step=1200, policy_version=np.array([-1, 0, 5, 2]),
-        obs=np.zeros((4, 3)), action=np.zeros((4, 2)), reward=np.zeros(4),
-        next_obs=np.zeros((4, 3)), terminated=np.zeros(4, bool), truncated=np.ones(4, bool))
-    assert same_verdict(decoder, good.encode())
-
-    def edited(field, index, value, dtype):
-        w = msgpack.unpackb(good.encode())
-        x = np.frombuffer(w[field]["data"], dtype).copy()
-        x[index] = value
-        w[field]["data"] = x.tobytes()
-        return repack(w)
-
-    cases = [(f, i, bad, np.float32, False) for f in ("obs", "action", "reward", "next_obs")
-             for i in (0, -1) for bad in (math.nan, math.inf, -math.inf)]
-    cases += [(f, i, b, np.uint8, b <= 1) for f in ("terminated", "truncated")
-              for i in (0, -1) for b in (1, 2, 255)]
-    cases += [("policy_version", i, v, np.int64, v >= -1) for i in (0, -1)
-              for v in (-1, -2, -(2**63), 2**63 - 1)]
-    for field, index, value, dtype, ok in cases:
-        q = edited(field, index, value, dtype)
-        assert len(q) == len(good.encode())
-        assert layout_accepts(decoder, q) == ok, (field, index, value)
-        assert same_verdict(decoder, q) == ok
-    w = msgpack.unpackb(good.encode())
-    raw = good.encode()
-    at = raw.index(b"\xa3seq\xcd") + 5  # seq = 300 is a uint16: over int64 as a uint64
-    too_big = raw[:at - 1] + b"\xcf" + (2**63).to_bytes(8, "big") + raw[at + 2:]
-    with pytest.raises(ProtocolError, match=r"transitions\.seq: 9223372036854775808 is"):
-        decoder.decode(too_big)
-    w["seq"] = 2**63 - 1
-    assert same_verdict(decoder, repack(w))  # learns the uint64 layout
-    assert not layout_accepts(decoder, too_big) and not same_verdict(decoder, too_big)
-
-
-def test_decoder_learns_nothing_from_another_encoder_or_kept_columns():
-    good = next(stream(seqs=[5]))
-    raw = bytearray(good)
-    at = raw.index(b"\xa3seq\x05") + 4  # seq = 5 as a (valid, non-canonical) uint8
-    odd = bytes(raw[:at] + b"\xcc\x05" + raw[at + 1:])
-    decoder = TransitionsDecoder()
-    assert decode_transitions(odd).seq == 5 and same_verdict(decoder, odd)
-    assert decoder._count == 0
-    raw = bytearray(next(stream(seqs=[300])))
-    at = raw.index(b"\xa3seq\xcd") + 4  # seq = 300 as an int16: the same length
-    assert same_verdict(decoder, bytes(raw[:at] + b"\xd1" + raw[at + 1:]))
-    assert decoder._count == 0
-    assert same_verdict(decoder, bytearray(good)) and decoder._count == 0  # not bytes
-    keep = TransitionsDecoder(omit=("ranges_m",))  # the pose is read: full path only
-    for p in stream(seqs=range(3), pose=np.zeros((4, 3))):
-        assert same_verdict(keep, p, omit=("ranges_m",))
-    assert keep._count == 0 and keep.hits == 0
-    nan_pose = TransitionBatch(**{**vars(decode_transitions(good)),
-                                  "pose": np.zeros((4, 3))}).to_wire()
-    nan_pose["pose"]["data"] = np.full((4, 3), np.nan, np.float32).tobytes()
-    with pytest.raises(ProtocolError, match=r"transitions\.pose: contains NaN"):
-        keep.decode(repack(nan_pose))
-    assert decoder.decode(repack(nan_pose)).pose is None  # omitted: dropped unread
-    with pytest.raises(ValueError, match="not optional columns"):
-        TransitionsDecoder(omit=("obs",))
-
-
-def test_decoder_keeps_a_bounded_number_of_layouts_per_stream():
-    decoder = TransitionsDecoder(max_layouts=3)
-    for actor in range(10):
-        for p in stream(actor_id=actor, seqs=range(2)):
-            assert same_verdict(decoder, p)
-        assert decoder._count <= 3
-        assert sum(map(len, decoder._layouts.values())) == decoder._count
-    keyed = TransitionsDecoder()
-    a, b = next(stream(actor_id=1, seqs=[9])), next(stream(actor_id=2, seqs=[9]))
-    assert keyed.decode(a, "k1").seq == keyed.decode(b, "k2").seq == 9
-    assert (keyed.decode(a, "k1"), keyed.hits) and keyed.hits == 1
-    keyed.decode(b, "k1")  # another stream's layout is not tried: the full path
-    assert (keyed.hits, keyed.misses) == (1, 3)
-
-
-@given(transition_batches(), st.data())
-@FUZZ
-def test_decoder_agrees_with_decode_transitions_on_mutated_streams(msg, data):
-    """Learn from a valid batch, then decode another batch of the same shapes with NaN /
-    Inf, bad bools or versions, flipped or cut bytes: the same verdicts."""
-    decoder = TransitionsDecoder()
-    first = msg.encode()
-    assert same_verdict(decoder, first)
-    w = wire(msg)
-    w["seq"], w["sent_time_ns"] = w["seq"] + 1, data.draw(st.integers(0, 2**64 - 1))
-    for _ in range(data.draw(st.integers(0, 2))):
-        field = data.draw(st.sampled_from(sorted(k for k, v in w.items()
-                                                 if isinstance(v, dict))))
-        b = bytearray(w[field]["data"])
-        if b:
-            i = data.draw(st.integers(0, len(b) - 1))
-            b[i] = data.draw(st.sampled_from([0x00, 0x01, 0x02, 0x7F, 0x80, 0xC0, 0xFF]))
-            w[field]["data"] = bytes(b)
-    second = bytearray(repack(w))
-    for _ in range(data.draw(st.integers(0, 2))):
-        i = data.draw(st.integers(0, len(second) - 1))
-        second[i] ^= data.draw(st.integers(1, 255))
-    same_verdict(decoder, bytes(second))
-    same_verdict(decoder, bytes(second[:data.draw(st.integers(0, len(second)))]))
 
 
 # -- the spec and the hot path ------------------------------------------------------------
@@ -891,8 +626,9 @@ def test_messages_md_hex_example_decodes_as_described():
 
 
 def test_decoding_a_batch_of_64_is_cheap():
-    """The learner must ingest >= 100,000 transitions/s; decode + validate alone runs at
-    about 2 M/s here, so this guard (200,000/s) has a 10x margin for a loaded CI."""
+    """The learner must ingest >= 200,000 transitions/s (``bench/transport.py``); decode +
+    validate alone runs at about 1 M/s here, so this guard has a 5x margin for a loaded
+    CI."""
     payload = batch(64, 14, 2).encode()
     decode_transitions(payload)
     n, t0 = 500, time.process_time()
