@@ -13,28 +13,25 @@ Loop, top to bottom (:meth:`Actor.run`):
 4. the rate limiter (:meth:`Actor._throttle`): wait while this actor is out of credit;
 5. at an episode end publish its stats on ``episodes/<id>`` and reset.
 
-Rate limiting is credit based, from the learner's receipts (``metrics/learner-receipts``,
-every ~0.1 s): each one carries this actor's next step expected by the learner (what it
-has received) and its *credit*, the transitions it may send beyond that. The learner
-hands out at most its headroom (what it can still take before it owes more than
-``learner.max_behind`` updates) over all live actors together, each actor's credit
-capped at its 1/N share, so all that the actors send, in flight or not, never pushes
-the learner past ``max_behind`` however stale a receipt is (staleness only holds an
-actor back a little longer). Once held, an actor waits until it has credit for a chunk
-(half its share, at most a batch) again, so it sends full batches, not slivers. It also
-waits while more than ``actors.max_in_flight`` of its transitions are unconfirmed.
+Rate limiting is credit based, from the learner's receipts (``receipts``, every ~0.1 s):
+each one carries this actor's next step expected by the learner (what it has received)
+and its *credit*, the transitions it may send beyond that. The learner hands out at most
+its headroom (what it can still take before it owes more than ``learner.max_behind``
+updates) over all live actors together, so all that the actors send, in flight or not,
+never pushes the learner past ``max_behind`` however stale a receipt is (staleness only
+holds an actor back a little longer). The arithmetic is :class:`actors.throttle.Throttle`
+(pure); here it is fed and asked under the one lock that guards everything the Zenoh
+callbacks share with the main loop.
 
 The actor never resends: a batch published while no learner listens is gone, and the
 learner sees the gap in the sequence numbers. It logs when it loses and regains the
 learner (liveliness), and keeps acting meanwhile with the weights it has.
 
 A learner that restarts (from its newest checkpoint) is a new *incarnation* (the
-``incarnation`` value of its metrics changes): its weight versions start again from the
+``incarnation`` of its receipts changes): its weight versions start again from the
 checkpoint's update count, lower than what the actor holds, so the actor takes the new
 incarnation's next weights whatever their version; and its delivery receipts restart
-from the checkpoint's counts, so what the actor sent before the new learner came up is
-no longer counted as in flight (else the throttle would wait for receipts that can
-never come).
+from the checkpoint's counts (handled by the Throttle).
 """
 
 from __future__ import annotations
@@ -48,6 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from actors.throttle import Throttle
 from protocol.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (
@@ -57,12 +55,11 @@ from protocol.messages import (
     Metrics,
     ProtocolError,
     TransitionBatch,
-    decode_metrics,
+    decode_receipts,
     decode_weights,
 )
 from protocol.policy import ExportedPolicy, PolicyError
 from protocol.session import (
-    RECEIPTS_COMPONENT,
     ROUTER_WAIT_S,
     AliveWatcher,
     declare_alive,
@@ -95,6 +92,7 @@ class ActorStats:
     timeouts: int = 0
     weights_received: int = 0
     weights_rejected: int = 0
+    receipts_rejected: int = 0  # malformed receipts, ignored
     policy_version: int = NO_POLICY
     learner_alive: bool = False
     learner_losses: int = 0  # times the learner went away while this actor ran
@@ -172,8 +170,12 @@ class Actor:
         self.act_dim = int(self.env.action_space.shape[0])
         self.rng = np.random.default_rng(cfg.run.seed + 7919 * (actor_id + 1))
         self.policy: ExportedPolicy | None = None
-        self._incoming: ExportedPolicy | None = None
+        # The one lock for all state the Zenoh callbacks share with the main loop (and the
+        # metrics thread): policy, _incoming, _any_version, _refetch, throttle,
+        # _first_step and the stats the callbacks write. Callbacks only decode, then
+        # hand over under it.
         self._lock = threading.Lock()
+        self._incoming: ExportedPolicy | None = None
         self._batch = _Batch(cfg.actors.batch_size, self.obs_dim, self.act_dim,
                              cfg.env.n_beams)
         self._seq = 0
@@ -190,18 +192,12 @@ class Actor:
             self._camera = camera_publisher(session, self.keys, actor_id)
         self._token = declare_alive(session, self.keys, "actor", actor_id)
         self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
-        self._acked = 0  # the learner's next expected step of ours (its receipts)
-        self._floor = 0  # our step count when the current learner came up: what was sent
-        # before that is received or lost, never in flight to it
-        self._limit: int | None = 0  # step we may go up to (credit); None: no limit
-        self._chunk = 1  # a held actor resumes once it has credit for this many steps
-        self._holding = False  # the credit limit holds us (hysteresis)
+        self.throttle = Throttle(actor_id, cfg.actors.batch_size, cfg.actors.max_in_flight,
+                                 bool(cfg.learner.max_behind), time.monotonic())
         self._receipt = threading.Event()  # set by each receipt: wakes the throttle
-        self._last_receipt = time.monotonic()  # when the newest receipt came
-        self._incarnation: int | None = None  # of the learner whose receipts we hold
         self._any_version = False  # take the next weights whatever their version
         self._refetch = False  # ask weights/latest from the main loop
-        self._receipts_sub = session.declare_subscriber(self.keys.metrics(RECEIPTS_COMPONENT),
+        self._receipts_sub = session.declare_subscriber(self.keys.receipts,
                                                         self._on_receipts)
         self._watcher = AliveWatcher(session, self.keys, "learner",
                                      on_join=self._learner_joined,
@@ -226,7 +222,8 @@ class Actor:
                 raise PolicyError(f"policy spec obs {policy.obs_dim} / act {policy.act_dim} "
                                   f"does not fit this env ({self.obs_dim} / {self.act_dim})")
         except (ProtocolError, PolicyError) as exc:
-            self.stats.weights_rejected += 1
+            with self._lock:
+                self.stats.weights_rejected += 1
             log.warning("actor %d: rejected weights: %s", self.id, exc)
             return
         with self._lock:
@@ -234,7 +231,7 @@ class Actor:
             if newest is None or policy.version > newest.version or self._any_version:
                 self._incoming = policy
                 self._any_version = False
-        self.stats.weights_received += 1
+            self.stats.weights_received += 1
 
     def _on_weights(self, sample) -> None:  # Zenoh thread: decode and hand over
         self._accept(sample.payload.to_bytes())
@@ -250,45 +247,35 @@ class Actor:
             self._accept(payload)
         return payload is not None
 
-    def _on_receipts(self, sample) -> None:  # Zenoh thread
+    def _on_receipts(self, sample) -> None:  # Zenoh thread: decode and hand over
         try:
-            values = decode_metrics(sample.payload.to_bytes()).values
-        except ProtocolError:
+            receipts = decode_receipts(sample.payload.to_bytes())
+        except ProtocolError as exc:
+            with self._lock:
+                self.stats.receipts_rejected += 1
+                rejected = self.stats.receipts_rejected
+            if rejected <= 3 or rejected % 1000 == 0:
+                log.warning("actor %d: ignored malformed receipts (%d so far): %s",
+                            self.id, rejected, exc)
             return
-        incarnation = values.get("incarnation")
-        if isinstance(incarnation, int) and incarnation != self._incarnation:
-            self._new_learner(incarnation)
-        acked = int(values.get(f"actor{self.id}_next_step", 0))
-        self._acked = acked
-        headroom = values.get("headroom", -1)
-        if isinstance(headroom, int) and headroom >= 0:
-            # A learner count above ours is an earlier incarnation's stream: then what we
-            # sent is not counted, and the credit goes on top of all of it. No credit
-            # for us: the learner has not seen our liveliness token yet.
-            base = max(min(acked, self._first_step), self._floor)
-            self._limit = base + max(int(values.get(f"actor{self.id}_credit", 0)), 0)
-            cap = int(values.get("credit_cap", 1))
-            self._chunk = max(1, min(self._batch.capacity, cap // 2))
-        else:  # the learner sets no limit
-            self._limit = None
-        self._last_receipt = time.monotonic()
+        with self._lock:
+            restarted = self.throttle.on_receipts(receipts, self._first_step,
+                                                  time.monotonic())
+            self.stats.learner_incarnations = self.throttle.incarnations
+            if restarted:  # its weight versions start again lower: take its next ones
+                self._any_version = self._refetch = True
+        if restarted:
+            log.info("actor %d: a new learner incarnation; will take its weights", self.id)
         self._receipt.set()
 
-    def _new_learner(self, incarnation: int) -> None:
-        """A learner incarnation other than the one we knew: restart the receipt count
-        from what we have sent now and take its weights even if their version is lower."""
-        known = self._incarnation is not None
-        self._incarnation = incarnation
-        self.stats.learner_incarnations += 1
-        if known:
-            self._floor = self._first_step
-            with self._lock:
-                self._any_version = True
-            self._refetch = True
-            log.info("actor %d: a new learner incarnation; will take its weights", self.id)
+    def _delivered(self) -> tuple[int, int]:
+        """(steps the learner confirmed, steps sent)."""
+        with self._lock:
+            return self.throttle.confirmed, self._first_step
 
-    def _acked_or_floor(self) -> int:
-        return max(self._acked, self._floor)
+    def _learner_alive(self) -> bool:
+        with self._lock:
+            return self.stats.learner_alive
 
     def wait_delivered(self, timeout_s: float) -> bool:
         """Wait until the learner reports having received everything this actor sent.
@@ -297,54 +284,44 @@ class Actor:
         would discard what the transport still holds (the learner may be applying
         backpressure). Returns False on time-out or when no learner is alive."""
         deadline = time.monotonic() + timeout_s
-        while self._acked_or_floor() < self._first_step:
-            if not self.stats.learner_alive or time.monotonic() > deadline:
+        while (counts := self._delivered())[0] < counts[1]:
+            if not self._learner_alive() or time.monotonic() > deadline:
                 log.warning("actor %d: learner confirmed %d of %d transitions before stop",
-                            self.id, self._acked_or_floor(), self._first_step)
+                            self.id, *counts)
                 return False
             time.sleep(0.05)
         return True
 
-    def _held(self) -> bool:
-        """True while the rate limiter holds this actor: it is out of credit (its steps,
-        sent or not, reached the limit of the newest receipt; once held, until it has
-        credit for ``_chunk`` steps again), or more than ``actors.max_in_flight`` of
-        its transitions are sent but unconfirmed."""
-        in_flight = self.cfg.actors.max_in_flight
-        if in_flight and self._first_step - self._acked_or_floor() > in_flight:
-            return True
-        limit = self._limit
-        if not self.cfg.learner.max_behind or limit is None:
-            self._holding = False
-            return False
-        ahead = limit - (self._first_step + self._batch.n)  # steps we may still take
-        self._holding = ahead < (self._chunk if self._holding else 1)
-        return self._holding
+    def _held(self, stop: threading.Event) -> bool:
+        """Whether the rate limiter holds this actor now (never for a learner that is
+        gone, nor once ``stop`` is set)."""
+        with self._lock:
+            return (self.stats.learner_alive and not stop.is_set()
+                    and self.throttle.held(self._first_step, self._batch.n))
 
     def _throttle(self, stop: threading.Event) -> None:
         """The rate limiter: wait while :meth:`_held`, woken by each receipt; never wait
         for a learner that is gone (then the actor acts on). A partial batch still goes
         out once ``actors.max_delay_s`` old, so the learner always gets what was done.
         The learner itself always drains, so delivery receipts stay prompt."""
-        if not (self.cfg.actors.max_in_flight or self.cfg.learner.max_behind):
-            return
-        if not (self.stats.learner_alive and not stop.is_set() and self._held()):
+        if not self.throttle.active or not self._held(stop):
             return  # the common case, every step: no waiting, no set-up
         t0 = last_log = time.monotonic()
         waited = False
         while True:
             self._receipt.clear()
-            if not (self.stats.learner_alive and not stop.is_set() and self._held()):
+            if not self._held(stop):
                 break
             waited = True
             now = time.monotonic()
             if self._batch.n and now - self._batch.opened >= self.cfg.actors.max_delay_s:
                 self._flush()
-            if now - self._last_receipt >= RECEIPTS_SILENT_S and now - last_log >= 10.0:
+            with self._lock:
+                silent = now - self.throttle.last_receipt
+            if silent >= RECEIPTS_SILENT_S and now - last_log >= 10.0:
                 log.warning("actor %d: held by the rate limiter for %.0f s and no receipts "
                             "from the learner for %.0f s (is %s allowed by access "
-                            "control?)", self.id, now - t0, now - self._last_receipt,
-                            self.keys.metrics(RECEIPTS_COMPONENT))
+                            "control?)", self.id, now - t0, silent, self.keys.receipts)
                 last_log = now
             self._receipt.wait(0.05)
         if waited:
@@ -352,36 +329,43 @@ class Actor:
             self.stats.throttled_s += time.monotonic() - t0
 
     def _learner_joined(self, role, ident) -> None:  # Zenoh thread
-        if not self.stats.learner_alive:
+        with self._lock:
+            came_up = not self.stats.learner_alive
+            if came_up:
+                self.throttle.learner_joined(self._first_step)
+            self.stats.learner_alive = True
+        if came_up:
             log.info("actor %d: learner %s is up", self.id, ident)
-            self._floor = self._first_step  # nothing sent so far is in flight to it
-            if self._limit is not None:  # a new learner: no credit before its receipts
-                self._limit = self._first_step
-        self.stats.learner_alive = True
 
     def _learner_left(self, role, ident) -> None:  # Zenoh thread
-        self.stats.learner_alive = bool(self._watcher.members())
-        if not self.stats.learner_alive:
-            self.stats.learner_losses += 1
+        alive = bool(self._watcher.members())
+        with self._lock:
+            self.stats.learner_alive = alive
+            if not alive:
+                self.stats.learner_losses += 1
+            version = self.stats.policy_version
+        if not alive:
             log.warning("actor %d: lost the learner; acting on with policy version %d",
-                        self.id, self.stats.policy_version)
+                        self.id, version)
         self._receipt.set()  # a throttle waiting for it stops waiting
 
     def _swap_policy(self) -> None:
         with self._lock:
             incoming, self._incoming = self._incoming, None
-        if incoming is not None:
-            if self.policy is None:
-                log.info("actor %d: first weights (version %d); leaving random actions",
-                         self.id, incoming.version)
-            self.policy = incoming
-            self.stats.policy_version = incoming.version
+            first = self.policy is None
+            if incoming is not None:
+                self.policy = incoming
+                self.stats.policy_version = incoming.version
+        if incoming is not None and first:
+            log.info("actor %d: first weights (version %d); leaving random actions",
+                     self.id, incoming.version)
 
     # -- acting -----------------------------------------------------------------------
 
     def _action(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
-        if self._refetch:  # a new learner incarnation: its newest weights, now
-            self._refetch = False
+        with self._lock:
+            refetch, self._refetch = self._refetch, False
+        if refetch:  # a new learner incarnation: its newest weights, now
             self.fetch_latest(timeout_s=0.5)
         self._swap_policy()
         if self.policy is None or self.stats.env_steps < self.cfg.actors.random_steps:
@@ -395,14 +379,16 @@ class Actor:
         msg = self._batch.take(self.id, self._seq, self._first_step)
         self._pub.put(msg.encode())
         self._seq += 1
-        self._first_step += n
+        with self._lock:
+            self._first_step += n
         self.stats.batches_sent += 1
         self.stats.transitions_sent += n
 
     def publish_metrics(self, final: bool = False) -> None:
         """``metrics/actor-<id>``: the counters, plus the depth client's (``depth_retries``
         grows while the depth service does not answer)."""
-        values = self.stats.values()
+        with self._lock:
+            values = self.stats.values()
         values["final"] = final
         if self.depth is not None:
             values.update({f"depth_{k}": v for k, v in self.depth.stats().items()})
@@ -422,7 +408,7 @@ class Actor:
         Only at start: transitions published before any learner listens would be lost,
         while a learner that goes away later is waited for by acting on."""
         t0 = last_log = time.monotonic()
-        while not self.stats.learner_alive:
+        while not self._learner_alive():
             if stop.wait(0.05):
                 return False
             if time.monotonic() - last_log >= 10.0:

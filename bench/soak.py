@@ -55,7 +55,6 @@ from bench.procs import rss_mb, terminate
 from protocol.config import load_config
 from protocol.keys import Keys
 from protocol.messages import ProtocolError, decode_metrics, decode_transitions
-from protocol.session import RECEIPTS_COMPONENT as RECEIPTS
 from protocol.session import free_tcp_endpoint, open_session
 
 STARTED = re.compile(r"zenav\.up: (\S+) started \(pid (\d+)\)")
@@ -91,7 +90,7 @@ class Watch:
         except ProtocolError:
             kind, who = str(sample.key_expr).split("/")[2], None  # e.g. camera
         if kind == "metrics":
-            kind = f"metrics/{who if who in ('learner', 'depth', RECEIPTS) else 'actor'}"
+            kind = f"metrics/{who if who in ('learner', 'depth') else 'actor'}"
         rows = 0
         if kind == "transitions":
             try:
@@ -102,7 +101,7 @@ class Watch:
             self.bytes[kind] += len(payload)
             self.counts[kind] += 1
             self.transition_rows += rows
-        if not kind.startswith("metrics") or who == RECEIPTS:
+        if not kind.startswith("metrics"):
             return
         try:
             m = decode_metrics(payload)
@@ -178,11 +177,12 @@ def memory_report(watch: Watch, warm_s: float) -> dict[str, Any]:
 def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
     """Bytes of the messages the bandwidth table needs, encoded by the codec with the
     run config's sizes: a full transition batch, the policy of the default networks
-    (SAC and DDPG), metrics/learner with ``actors`` actor accounts, a camera frame for
-    the depth service and its reply."""
+    (SAC and DDPG), metrics/learner and the receipts with ``actors`` actor accounts, a
+    camera frame for the depth service and its reply."""
     import numpy as np
 
     from learner import make_agent
+    from learner.credit import CreditLedger
     from learner.ingest import Ingest
     from learner.replay import ReplayBuffer
     from protocol.messages import (
@@ -218,11 +218,10 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
     values = {"updates": 123456, "buffer_size": 100000, "incarnation": 1797153846851892,
               **ingest.metrics()}
     sizes[f"metrics_learner_{actors}_actors"] = len(Metrics("learner", values).encode())
-    receipts = {"incarnation": 1797153846851892, "updates": 123456, "owed_updates": 480,
-                "headroom": 20, "actors_alive": actors, "credit_cap": 5}
-    for i in range(actors):
-        receipts.update({f"actor{1000 + i}_next_step": 1_234_567, f"actor{1000 + i}_credit": 3})
-    sizes[f"receipts_{actors}_actors"] = len(Metrics(RECEIPTS, receipts).encode())
+    receipts = CreditLedger().receipts(
+        incarnation=1797153846851892, updates=123456, owed_updates=480, headroom=300,
+        budget=500, live=sorted(ingest.accounts), accounts=ingest.accounts)
+    sizes[f"receipts_{actors}_actors"] = len(receipts.encode())
     frame = rng.integers(0, 255, (e.camera_height, e.camera_width, 3), dtype=np.uint8)
     sizes["depth_request"] = len(DepthRequest(7, 99, frame).encode())
     sizes["depth_reply"] = len(DepthReply(7, 99, rng.random(e.n_beams, dtype=np.float32) + 0.2,

@@ -10,26 +10,27 @@ Loop, top to bottom (:meth:`Learner.run`):
 3. every ``broadcast_every`` updates publish the policy on ``weights`` (versioned by the
    update count) and keep it for ``weights/latest`` queries (late joiners);
 4. every RECEIPTS_PERIOD_S (also between two updates of a turn) publish the small
-   ``metrics/learner-receipts``: per actor the next step expected (delivery receipts),
-   the owed updates, the *headroom* and the number of live actors; every
-   METRICS_PERIOD_S the full ``metrics/learner``; every ``checkpoint_every_s``
-   checkpoint.
+   ``receipts`` (:class:`protocol.messages.Receipts`): per actor the next step expected
+   (delivery receipts) and its credit, the owed updates, the *headroom* and the number
+   of live actors; every METRICS_PERIOD_S the full ``metrics/learner``; every
+   ``checkpoint_every_s`` checkpoint.
 
-The rate limiter is credit based. The headroom is how many more transitions the
-learner can take before it owes more than ``learner.max_behind`` updates; an actor may
-run ahead of its own receipt by its share of it (headroom / live actors), so all that
-the actors have sent, in flight or not, keeps the owed count within ``max_behind``
-however stale a receipt is (staleness only costs throughput, never overshoot). The
-learner itself always drains, so nothing waits in the transport.
+The rate limiter is credit based (:mod:`learner.credit`): the headroom is how many more
+transitions the learner can take before it owes more than ``learner.max_behind``
+updates, and each live actor may run ahead of its own receipt by at most its share of
+it, so all that the actors have sent, in flight or not, keeps the owed count within
+``max_behind`` however stale a receipt is. The learner itself always drains, so
+nothing waits in the transport.
 
 A message that fails validation is counted (per actor and per reason), logged once in a
 while, and never reaches the replay buffer.
 
 Restarts: a learner started on a run directory resumes from the newest checkpoint there
 (networks, targets, optimisers, alpha, update count, replay buffer, per-actor accounts)
-and broadcasts its weights at once. Its metrics carry ``incarnation`` (microseconds
-since the epoch at start) so actors can tell a restarted learner from the one they knew:
-its weight versions and delivery receipts start again from the checkpoint's counts.
+and broadcasts its weights at once. Its receipts and metrics carry ``incarnation``
+(microseconds since the epoch at start) so actors can tell a restarted learner from the
+one they knew: its weight versions and delivery receipts start again from the
+checkpoint's counts.
 Transitions received after the last checkpoint died with the old process; the actors'
 next batches show them as a sequence gap (``transitions_lost``).
 """
@@ -57,13 +58,13 @@ from learner.checkpoint import (
     prune_checkpoints,
     save_checkpoint,
 )
+from learner.credit import CreditLedger
 from learner.ingest import Ingest
 from learner.replay import ReplayBuffer, ReplayError
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import NO_POLICY, Metrics, PolicyWeights
+from protocol.messages import NO_LIMIT, NO_POLICY, Metrics, PolicyWeights, Receipts
 from protocol.session import (
-    RECEIPTS_COMPONENT,
     ROUTER_WAIT_S,
     AliveWatcher,
     declare_alive,
@@ -76,54 +77,10 @@ from protocol.spaces import ACT_DIM, obs_dim
 log = logging.getLogger("zenav.learner")
 
 METRICS_PERIOD_S = 0.5
-RECEIPTS_PERIOD_S = 0.1  # metrics/learner-receipts: the actors' credit; keep it short
-RECEIPTS = RECEIPTS_COMPONENT
+RECEIPTS_PERIOD_S = 0.1  # receipts: the actors' credit; keep it short
 FIFO_CAPACITY = 8  # batches queued between Zenoh and the main loop: small, so a
 # learner that stops draining (rate limiter) holds the actors back quickly
 UPDATES_PER_TURN = 16  # updates between two drains of the FIFO (keeps ingest latency low)
-
-
-class CreditLedger:
-    """The rate limiter's credit: how many transitions each live actor may send beyond
-    what this learner has received from it (``next_step``), such that all of them
-    together, in flight or not, never exceed the learner's headroom.
-
-    A grant is kept per actor id as an absolute step (in the learner's ``next_step``
-    units); the credit is grant minus ``next_step``. Each allocation hands out what is
-    free (headroom minus the credit outstanding) in equal parts, each actor's credit
-    capped at ``cap`` (its 1/N share of the budget: an idle actor cannot hoard it all).
-    A grant falls back to ``next_step`` when the actor's stream restarted (its steps
-    count from 0 again) and is forgotten when the actor leaves."""
-
-    def __init__(self) -> None:
-        self.grants: dict[int, int] = {}
-        self._restarts: dict[int, int] = {}
-
-    def allocate(self, live: list[int], accounts: dict, headroom: int, cap: int
-                 ) -> dict[int, int]:
-        """Credit per live actor id after handing out what is free."""
-        for i in [i for i in self.grants if i not in live]:
-            del self.grants[i]
-            self._restarts.pop(i, None)
-        credit: dict[int, int] = {}
-        for i in live:
-            acct = accounts.get(i)
-            nxt, restarts = (acct.next_step, acct.restarts) if acct is not None else (0, 0)
-            grant = self.grants.get(i)
-            if grant is None or self._restarts.get(i) != restarts:
-                grant = nxt
-            self.grants[i], self._restarts[i] = max(grant, nxt), restarts
-            credit[i] = self.grants[i] - nxt
-        free = headroom - sum(credit.values())
-        if live and free > 0:
-            share = max(free // len(live), 1)
-            for i in live:
-                more = min(share, cap - credit[i], free)
-                if more > 0:
-                    self.grants[i] += more
-                    credit[i] += more
-                    free -= more
-        return credit
 
 
 class Learner:
@@ -159,7 +116,7 @@ class Learner:
                                                zenoh.handlers.FifoChannel(FIFO_CAPACITY))
         self._weights = weights_publisher(session, self.keys)
         self._metrics = metrics_publisher(session, self.keys, "learner")
-        self._receipts = receipts_publisher(session, self.keys, RECEIPTS)
+        self._receipts = receipts_publisher(session, self.keys)
         self._latest = session.declare_queryable(self.keys.weights_latest, self._on_latest)
         self._token = declare_alive(session, self.keys, "learner", 0)
         self._watcher = AliveWatcher(
@@ -226,12 +183,12 @@ class Learner:
 
     def headroom(self) -> int:
         """Transitions this learner can still take before it owes more than
-        ``learner.max_behind`` updates; -1 when there is no limit (``max_behind`` 0 or
-        ``utd_ratio`` 0). Before the first update: what is left of the warm-up plus
-        the whole budget."""
+        ``learner.max_behind`` updates; NO_LIMIT (-1) when there is no limit
+        (``max_behind`` 0 or ``utd_ratio`` 0). Before the first update: what is left of
+        the warm-up plus the whole budget."""
         lc = self.cfg.learner
         if lc.max_behind <= 0 or lc.utd_ratio <= 0:
-            return -1
+            return NO_LIMIT
         if len(self.buffer) < self._warmup_target():
             return self.credit_budget()
         limit = lc.warmup_steps + (lc.max_behind + self.agent.updates) / lc.utd_ratio
@@ -273,32 +230,23 @@ class Learner:
 
     # -- receipts and metrics -----------------------------------------------------------
 
-    def receipts(self) -> dict[str, Any]:
-        """``metrics/learner-receipts``: what the actors' rate limiter needs, small enough
-        to go out every RECEIPTS_PERIOD_S (two figures per actor): per actor its next step
-        expected (``actor<i>_next_step``) and its credit (``actor<i>_credit``), the
-        credit cap, the owed updates and the headroom (-1: no limit)."""
+    def receipts(self) -> Receipts:
+        """``receipts``: what the actors' rate limiter needs, small enough to go out
+        every RECEIPTS_PERIOD_S: per actor its next step expected and its credit, the
+        credit cap, the owed updates and the headroom (NO_LIMIT: no limit)."""
         owed = self.owed_updates()
         if self._first_update is not None:
             self._owed_sum += owed
             self._owed_samples += 1
         live = [i for _, i in self._watcher.members() if isinstance(i, int)]
-        headroom = self.headroom()
-        values: dict[str, Any] = {
-            "incarnation": self.incarnation, "updates": self.agent.updates,
-            "owed_updates": owed, "headroom": headroom, "actors_alive": len(live)}
-        values.update({f"actor{i}_next_step": a.next_step
-                       for i, a in self.ingest.accounts.items()})
-        if headroom >= 0:
-            cap = max(1, self.credit_budget() // max(len(live), 1))
-            credit = self.credit.allocate(live, self.ingest.accounts, headroom, cap)
-            values["credit_cap"] = cap
-            values.update({f"actor{i}_credit": c for i, c in credit.items()})
-        return values
+        return self.credit.receipts(
+            incarnation=self.incarnation, updates=self.agent.updates, owed_updates=owed,
+            headroom=self.headroom(), budget=self.credit_budget(), live=live,
+            accounts=self.ingest.accounts)
 
     def publish_receipts(self) -> None:
         self._last_receipts = time.monotonic()
-        self._receipts.put(Metrics(RECEIPTS, self.receipts()).encode())
+        self._receipts.put(self.receipts().encode())
 
     def maybe_publish_receipts(self) -> None:
         """Receipts if RECEIPTS_PERIOD_S has passed since the last ones."""

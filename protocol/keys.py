@@ -1,6 +1,6 @@
 """Every Zenoh key expression of a run, built in one place from the run name.
 
-All keys live under ``zenav/<run>/`` (DESIGN.md section 2)::
+All keys live under ``zenav/<run>/`` (``protocol/MESSAGES.md`` section 4)::
 
     keys = Keys("exp1")
     keys.transitions(3)      # 'zenav/exp1/transitions/3'
@@ -23,7 +23,7 @@ ROOT = "zenav"
 _NAME_RE = re.compile(NAME_PATTERN)
 
 KINDS = ("transitions", "weights", "weights_latest", "depth_infer", "episodes",
-         "metrics", "alive")
+         "receipts", "metrics", "alive")
 """What :meth:`Keys.parse` can return as ``kind``."""
 
 
@@ -89,6 +89,11 @@ class Keys:
     def episodes_all(self) -> str:
         return f"{self.prefix}/episodes/*"
 
+    @property
+    def receipts(self) -> str:
+        """Where the learner puts its Receipts (delivery receipts, rate-limiter credit)."""
+        return f"{self.prefix}/receipts"
+
     def metrics(self, component: str) -> str:
         """Where ``component`` (``learner``, ``depth``, ``actor-3``) puts its Metrics."""
         return f"{self.prefix}/metrics/{check_name('metrics component', component)}"
@@ -133,6 +138,8 @@ class Keys:
                 return "weights_latest", None
             case ["depth", "infer"]:
                 return "depth_infer", None
+            case ["receipts"]:
+                return "receipts", None
             case ["transitions" | "episodes" as kind, ident] if _is_id(ident):
                 return kind, int(ident)
             case ["metrics", component] if _NAME_RE.fullmatch(component):

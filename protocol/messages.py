@@ -63,6 +63,10 @@ MAX_DIM = 4096
 """Most entries of one observation, action, range vector or disparity row."""
 MAX_IMAGE_SIDE = 4096
 """Largest camera frame height or width, pixels (``env.camera_*`` have the same max)."""
+MAX_ACTORS = 65_536
+"""Most actor rows in one receipts message."""
+NO_LIMIT = -1
+"""``headroom`` of receipts from a learner that sets no rate limit."""
 
 NO_POLICY = -1
 """``policy_version`` of transitions taken before any PolicyWeights arrived (random)."""
@@ -383,6 +387,65 @@ class EpisodeStats(Message):
 
 
 @dataclass(eq=False)
+class Receipts(Message):
+    """The learner's delivery receipts and rate-limiter credit, put every ~0.1 s for
+    every actor (all counts in transitions, i.e. env steps of one actor).
+
+    One row per actor the learner accounts for or grants credit to, sorted by
+    ``actor_id`` (n,) int64, each id once: ``next_step`` (n,) int64 the actor's step the
+    learner expects next (it has received the current stream up to there), ``credit``
+    (n,) int64 the transitions the actor may send beyond ``next_step``. An actor without
+    a row has neither (0, 0: :meth:`of`). ``headroom``: transitions the learner can still
+    take before it owes more than ``learner.max_behind`` updates, or NO_LIMIT (-1): no
+    rate limit, then every credit and ``credit_cap`` are 0. ``credit_cap`` (>= 1 under a
+    limit): the most credit one actor is granted (its 1/N share of the budget).
+    ``incarnation`` tells learner processes apart (Unix us at the process's start: a
+    new value is a restarted learner); ``updates`` its gradient updates so far,
+    ``owed_updates`` those it owes its update-to-data ratio, ``actors_alive`` the live
+    actors it counts; ``time_ns`` Unix ns."""
+
+    TYPE: ClassVar[str] = "receipts"
+    ARRAYS: ClassVar[dict[str, tuple[str, Shape]]] = {
+        "actor_id": ("<i8", ("n",)), "next_step": ("<i8", ("n",)),
+        "credit": ("<i8", ("n",))}
+    DIMS: ClassVar[dict[str, tuple[int, int]]] = {"n": (0, MAX_ACTORS)}
+
+    incarnation: int
+    updates: int
+    owed_updates: int
+    headroom: int
+    credit_cap: int
+    actors_alive: int
+    actor_id: np.ndarray
+    next_step: np.ndarray
+    credit: np.ndarray
+    time_ns: int = field(default_factory=time.time_ns)
+
+    def __post_init__(self) -> None:
+        w = self.TYPE
+        _ints(self, ("incarnation", "updates", "owed_updates", "credit_cap", "actors_alive",
+                     "time_ns"))
+        self.headroom = check_int(f"{w}.headroom", self.headroom, lo=NO_LIMIT)
+        self._check_arrays()
+        for name in ("actor_id", "next_step", "credit"):
+            _min_at_least(self, name, 0)
+        if self.actor_id.size > 1 and not (self.actor_id[1:] > self.actor_id[:-1]).all():
+            raise ProtocolError(f"{w}.actor_id: must be strictly increasing (one row per "
+                                f"actor)")
+        if self.headroom == NO_LIMIT and (self.credit_cap or self.credit.any()):
+            raise ProtocolError(f"{w}.credit_cap: credit without a limit (headroom -1)")
+        if self.headroom != NO_LIMIT and self.credit_cap < 1:
+            raise ProtocolError(f"{w}.credit_cap: must be >= 1 under a limit")
+
+    def of(self, actor_id: int) -> tuple[int, int]:
+        """``(next_step, credit)`` of actor ``actor_id``; (0, 0) when it has no row."""
+        i = int(np.searchsorted(self.actor_id, actor_id))
+        if i < self.actor_id.size and self.actor_id[i] == actor_id:
+            return int(self.next_step[i]), int(self.credit[i])
+        return 0, 0
+
+
+@dataclass(eq=False)
 class Metrics(Message):
     """A flat set of named scalars from one component (``learner``, ``actor-3``, ...).
 
@@ -476,7 +539,8 @@ class DepthReply(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (
-    TransitionBatch, PolicyWeights, EpisodeStats, Metrics, DepthRequest, DepthReply)}
+    TransitionBatch, PolicyWeights, EpisodeStats, Receipts, Metrics, DepthRequest,
+    DepthReply)}
 
 
 def _message_class(wire: dict[str, Any]) -> type[Message]:
@@ -524,6 +588,12 @@ def decode_episode(payload: bytes | bytearray | memoryview,
     return _decode_as(EpisodeStats, payload, max_bytes)
 
 
+def decode_receipts(payload: bytes | bytearray | memoryview,
+                    max_bytes: int = MAX_PAYLOAD_BYTES) -> Receipts:
+    """A :class:`Receipts` (any other message type is a ProtocolError)."""
+    return _decode_as(Receipts, payload, max_bytes)
+
+
 def decode_metrics(payload: bytes | bytearray | memoryview,
                    max_bytes: int = MAX_PAYLOAD_BYTES) -> Metrics:
     """A :class:`Metrics` (any other message type is a ProtocolError)."""
@@ -543,10 +613,12 @@ def decode_depth_reply(payload: bytes | bytearray | memoryview,
 
 
 __all__ = [
+    "MAX_ACTORS",
     "MAX_DIM",
     "MAX_IMAGE_SIDE",
     "MAX_ROWS",
     "MESSAGE_TYPES",
+    "NO_LIMIT",
     "NO_POLICY",
     "OUTCOMES",
     "PROTOCOL_VERSION",
@@ -557,12 +629,14 @@ __all__ = [
     "Metrics",
     "PolicyWeights",
     "ProtocolError",
+    "Receipts",
     "TransitionBatch",
     "decode",
     "decode_depth_reply",
     "decode_depth_request",
     "decode_episode",
     "decode_metrics",
+    "decode_receipts",
     "decode_transitions",
     "decode_weights",
 ]

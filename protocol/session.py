@@ -31,8 +31,8 @@ Quality of service per key kind (see MESSAGES.md): transitions and episodes are
 reliable with BLOCK congestion control (a full queue slows the actor, nothing is lost);
 weights are reliable with DROP at DATA_HIGH priority (a slow actor must not stall the
 learner's broadcast, a newer version always follows and ``weights/latest`` answers);
-metrics are reliable, DROP, DATA_LOW; the learner's receipts (``metrics/learner-receipts``,
-the actors' rate-limiter credit, small and frequent) are reliable, DROP, INTERACTIVE_LOW
+metrics are reliable, DROP, DATA_LOW; the learner's receipts (``receipts``, the actors'
+rate-limiter credit, small and frequent) are reliable, DROP, INTERACTIVE_LOW
 and express, so a queue of transitions or weights never delays them. Express (no
 batching) is off everywhere else: batching is what gives the throughput.
 """
@@ -66,10 +66,6 @@ sets one."""
 
 ROUTER_WAIT_S = 60.0
 """How long a standalone role waits for its router to answer before it gives up."""
-
-RECEIPTS_COMPONENT = "learner-receipts"
-"""Metrics component (key ``metrics/learner-receipts``) of the learner's delivery
-receipts and rate-limiter credit, published every ~0.1 s and read by every actor."""
 
 ENCODING = "application/msgpack"
 """Zenoh encoding stamped on every zenav publication."""
@@ -262,11 +258,10 @@ def metrics_publisher(session: zenoh.Session, keys: Keys, component: str
     return declare_publisher(session, keys.metrics(component), "metrics")
 
 
-def receipts_publisher(session: zenoh.Session, keys: Keys, component: str
-                       ) -> zenoh.Publisher:
+def receipts_publisher(session: zenoh.Session, keys: Keys) -> zenoh.Publisher:
     """Reliable, dropping, express, interactive-priority publisher of the learner's
-    delivery receipts (Metrics of ``component`` on ``metrics/<component>``)."""
-    return declare_publisher(session, keys.metrics(component), "receipts")
+    Receipts (delivery receipts and rate-limiter credit) on ``receipts``."""
+    return declare_publisher(session, keys.receipts, "receipts")
 
 
 def wait_for(condition: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:

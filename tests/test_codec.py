@@ -21,6 +21,7 @@ from protocol.messages import (
     MAX_DIM,
     MAX_ROWS,
     MESSAGE_TYPES,
+    NO_LIMIT,
     NO_POLICY,
     DepthReply,
     DepthRequest,
@@ -29,12 +30,14 @@ from protocol.messages import (
     Metrics,
     PolicyWeights,
     ProtocolError,
+    Receipts,
     TransitionBatch,
     decode,
     decode_depth_reply,
     decode_depth_request,
     decode_episode,
     decode_metrics,
+    decode_receipts,
     decode_transitions,
     decode_weights,
 )
@@ -96,6 +99,21 @@ episode_stats = st.builds(
     policy_version=st.integers(NO_POLICY, 10**6), env_steps=st.integers(0, 10**9),
     wall_time_s=st.floats(0, 1e5))
 
+@st.composite
+def receipts(draw) -> Receipts:
+    ids = sorted(draw(st.sets(st.integers(0, 2**40), max_size=6)))
+    limited = draw(st.booleans())
+    credit = [draw(st.integers(0, 10**6)) if limited else 0 for _ in ids]
+    return Receipts(
+        incarnation=draw(st.integers(0, 2**62)), updates=draw(st.integers(0, 10**9)),
+        owed_updates=draw(st.integers(0, 10**6)),
+        headroom=draw(st.integers(0, 10**6)) if limited else NO_LIMIT,
+        credit_cap=draw(st.integers(1, 10**6)) if limited else 0,
+        actors_alive=draw(st.integers(0, 100)), actor_id=np.array(ids, np.int64),
+        next_step=np.array([draw(st.integers(0, 2**62)) for _ in ids], np.int64),
+        credit=np.array(credit, np.int64))
+
+
 metrics = st.builds(
     Metrics, component=st.from_regex(r"[a-z][a-z0-9_-]{0,15}", fullmatch=True),
     values=st.dictionaries(
@@ -120,8 +138,8 @@ def depth_replies(draw) -> DepthReply:
                       disparity=draw(st.none() | f32(st.integers(1, 20), 0, 1)))
 
 
-any_message = st.one_of(transition_batches(), policy_weights(), episode_stats, metrics,
-                        depth_requests, depth_replies())
+any_message = st.one_of(transition_batches(), policy_weights(), episode_stats, receipts(),
+                        metrics, depth_requests, depth_replies())
 
 msgpack_values = st.recursive(
     st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats()
@@ -200,6 +218,8 @@ def test_typed_decoders_return_their_type_and_refuse_others():
              (PolicyWeights(3, "sac", {"a": 1}, {"w": np.ones(2, np.float32)}, 9),
               decode_weights),
              (EpisodeStats(0, 1, 2.5, 10, 1, "timeout", 3, 99, 1.5), decode_episode),
+             (Receipts(7, 100, 3, 250, 125, 2, np.array([0, 4]), np.array([64, 0]),
+                       np.array([125, 125])), decode_receipts),
              (Metrics("learner", {"updates_per_s": 12.5}), decode_metrics),
              (DepthRequest(0, 1, np.zeros((4, 5, 3), np.uint8)), decode_depth_request),
              (DepthReply(0, 1, np.ones(10, np.float32), 3.5), decode_depth_reply)]
@@ -298,8 +318,8 @@ def test_flipped_and_truncated_payloads_are_rejected_cleanly(msg, data):
 
 def test_version_and_type_are_checked_first():
     w = wire(batch())
-    rejected(repack({**w, "v": 2}), r"transitions\.v: protocol version 2, this decoder "
-                                     r"speaks 1")
+    rejected(repack({**w, "v": 1}), r"transitions\.v: protocol version 1, this decoder "
+                                     r"speaks 2")
     rejected(repack({**w, "v": "1"}), r"transitions\.v")
     rejected(repack({k: v for k, v in w.items() if k != "v"}), r"transitions\.v")
     rejected(repack({**w, "type": "transition"}), r"payload\.type: 'transition' is not one of")
@@ -400,6 +420,25 @@ def test_scalar_fields_are_typed_and_ranged():
     rp = wire(DepthReply(0, 1, np.ones(3, np.float32)))
     rejected(repack({**rp, "ranges": codec.encode_array(-np.ones(3, np.float32))}),
              r"depth_reply\.ranges: must be >= 0")
+
+
+def test_receipts_rows_and_their_rules():
+    r = Receipts(7, 100, 3, 250, 50, 2, np.array([4, 9]), np.array([100, 0]),
+                 np.array([7, 50]))
+    assert r.of(4) == (100, 7) and r.of(9) == (0, 50) and r.of(5) == (0, 0)
+    assert decode_receipts(r.encode()).of(4) == (100, 7)
+    w = wire(r)
+    for field, value, match in [
+            ("actor_id", np.array([9, 4]), r"receipts\.actor_id: must be strictly increasing"),
+            ("actor_id", np.array([4, 4]), r"receipts\.actor_id: must be strictly increasing"),
+            ("credit", np.array([1, -1]), r"receipts\.credit: must be >= 0"),
+            ("next_step", np.array([1, 2, 3]), r"receipts\.next_step: expected shape \(n=2\)"),
+            ("headroom", -2, r"receipts\.headroom: -2 is outside"),
+            ("credit_cap", 0, r"receipts\.credit_cap: must be >= 1 under a limit"),
+            ("headroom", NO_LIMIT, r"receipts\.credit_cap: credit without a limit")]:
+        bad = codec.encode_array(value.astype(np.int64)) if isinstance(value, np.ndarray) \
+            else value
+        rejected(repack({**w, field: bad}), match)
 
 
 def test_meta_must_be_json_like_and_shallow():

@@ -25,6 +25,7 @@ def test_every_key_of_a_run():
     assert k.depth_infer == "zenav/exp1/depth/infer"
     assert k.episodes(0) == "zenav/exp1/episodes/0"
     assert k.episodes_all == "zenav/exp1/episodes/*"
+    assert k.receipts == "zenav/exp1/receipts"
     assert k.metrics("learner") == "zenav/exp1/metrics/learner"
     assert k.metrics_all == "zenav/exp1/metrics/*"
     assert k.alive("actor", 7) == "zenav/exp1/alive/actor/7"
@@ -61,6 +62,7 @@ def test_parse_inverts_every_builder():
              k.transitions(2**63 - 1): ("transitions", 2**63 - 1),
              k.weights_latest: ("weights_latest", None),
              k.depth_infer: ("depth_infer", None), k.episodes(0): ("episodes", 0),
+             k.receipts: ("receipts", None),
              k.metrics("depth"): ("metrics", "depth"),
              k.alive("actor", 4): ("alive", ("actor", 4)),
              k.alive("learner", "main"): ("alive", ("learner", "main"))}
@@ -75,6 +77,7 @@ def test_parse_inverts_every_builder():
     "zenav/run-2.b/transitions/x", "zenav/run-2.b/transitions/007",
     "zenav/run-2.b/transitions/-1", "zenav/run-2.b/transitions/1/2",
     "zenav/run-2.b/alive/actor", "zenav/run-2.b/metrics/*", "zenav/run-2.b/weights/old",
+    "zenav/run-2.b/receipts/0",
     "zenav/run-2.b/transitions/" + "9" * 30, f"zenav/run-2.b/transitions/{2**63}"])
 def test_parse_refuses_foreign_keys(key):
     with pytest.raises(ProtocolError, match="key "):
@@ -85,7 +88,8 @@ def test_parse_refuses_foreign_keys(key):
 def test_built_keys_are_canonical_zenoh_keys_and_round_trip(run, actor_id, role, component):
     k = Keys(run)
     for key in (k.transitions(actor_id), k.episodes(actor_id), k.metrics(component),
-                k.alive(role, component), k.weights, k.weights_latest, k.depth_infer):
+                k.alive(role, component), k.weights, k.weights_latest, k.depth_infer,
+                k.receipts):
         assert str(zenoh.KeyExpr(key)) == key  # valid and already canonical
         assert zenoh.KeyExpr(k.root_all).includes(key)
         k.parse(key)

@@ -1,6 +1,7 @@
 """The learner process over real Zenoh: hostile input is counted and never reaches the
 replay buffer, sequence gaps are accounted, weights go out and weights/latest answers,
-and a restarted learner resumes from its checkpoint."""
+a restarted learner resumes from its checkpoint; and the rate limiter, both halves
+(the learner's CreditLedger, the actor's Throttle) in a simulation and over Zenoh."""
 
 from __future__ import annotations
 
@@ -8,21 +9,31 @@ import threading
 import time
 from types import SimpleNamespace
 
+import gymnasium as gym
 import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from actors.process import Actor
+from actors.throttle import Throttle
+from learner.credit import CreditLedger
 from learner.ingest import Ingest
-from learner.process import CreditLedger, Learner
+from learner.process import Learner
 from learner.replay import ReplayBuffer
 from protocol.config import RunConfig
 from protocol.keys import Keys
-from protocol.messages import TransitionBatch, decode_metrics, decode_weights
+from protocol.messages import (
+    NO_LIMIT,
+    Metrics,
+    Receipts,
+    TransitionBatch,
+    decode_receipts,
+    decode_weights,
+)
 from protocol.policy import ExportedPolicy
 from protocol.session import (
-    RECEIPTS_COMPONENT,
     declare_alive,
     open_session,
     query_one,
@@ -175,25 +186,55 @@ def test_restart_resumes_from_checkpoint(endpoint, tmp_path):
 # -- the rate limiter's credit -------------------------------------------------------------
 
 
-@pytest.mark.parametrize("receipt_delay,batch_delay", [(5, 10), (25, 40)])
+def receipts(rows: dict[int, tuple[int, int]] | None = None, incarnation: int = 1,
+             headroom: int = 1000, cap: int = 50) -> Receipts:
+    """Receipts with ``rows``: actor id -> (next step, credit)."""
+    ids = sorted(rows or {})
+    return Receipts(incarnation=incarnation, updates=0, owed_updates=0, headroom=headroom,
+                    credit_cap=cap if headroom != NO_LIMIT else 0, actors_alive=len(ids),
+                    actor_id=np.array(ids, np.int64),
+                    next_step=np.array([rows[i][0] for i in ids], np.int64),
+                    credit=np.array([rows[i][1] for i in ids], np.int64))
+
+
+@pytest.mark.parametrize("receipt_delay,batch_delay,restart_at", [
+    (5, 10, None), (25, 40, None), (5, 10, 3000)])
 def test_credit_keeps_owed_updates_within_max_behind_despite_stale_receipts(
-        receipt_delay, batch_delay):
-    """A model of the protocol: 4 actors of random speed, batches and receipts that
-    arrive late (in order), a learner slower than the actors. The actors step only up to
-    their receipt's ``next_step + credit``; the learner never owes more than
+        receipt_delay, batch_delay, restart_at):
+    """A model of the protocol, both halves of the rate limiter as they run: the
+    learner's CreditLedger issues Receipts (encoded, decoded), each of 4 actors of random
+    speed steps while its Throttle lets it; batches and receipts arrive late (in order),
+    the learner is slower than the actors. The learner never owes more than
     ``max_behind`` updates however late the receipts and batches, and while the budget
-    outlasts a round trip (200 / 3 ticks against at most 5 + 10) it is kept busy."""
+    outlasts a round trip (200 / 3 ticks against at most 5 + 10) it is kept busy. With
+    ``restart_at`` the learner restarts from an older checkpoint (a new incarnation, a
+    fresh ledger, what was in flight lost); the actors go on without a deadlock."""
     rng = np.random.default_rng(0)
     max_behind, n_actors, rate = 200, 4, 3  # rate: the learner's updates per tick
-    ledger = CreditLedger()
+    ledger, incarnation = CreditLedger(), 1
     accounts: dict[int, SimpleNamespace] = {}
-    steps, limit = [0] * n_actors, [0] * n_actors
+    throttles = [Throttle(i, batch_capacity=8, max_in_flight=0, credit_limited=True, now=0.0)
+                 for i in range(n_actors)]
+    for th in throttles:
+        th.learner_joined(0)
+    sent = [0] * n_actors
     batches: list[tuple[int, int, int, int]] = []  # (arrival tick, actor, first step, n)
     last_arrival = [0] * n_actors
-    receipts: list[tuple[int, dict[int, int]]] = []
+    in_transit: list[tuple[int, bytes]] = []  # (arrival tick, receipts payload)
     last_receipt = 0
     total = updates = worst = busy = 0
+    checkpoint = (0, 0, {})
+    sent_at_restart = list(sent)
     for t in range(6000):
+        if t == restart_at:  # from the checkpoint; the old process's traffic dies with it
+            total, updates, saved = checkpoint
+            accounts = {i: SimpleNamespace(**vars(a)) for i, a in saved.items()}
+            ledger, incarnation = CreditLedger(), incarnation + 1
+            batches.clear()
+            in_transit.clear()
+            for i, th in enumerate(throttles):
+                th.learner_joined(sent[i])  # the liveliness token came back
+            sent_at_restart = list(sent)
         for b in [b for b in batches if b[0] <= t]:
             batches.remove(b)
             acct = accounts.setdefault(b[1], SimpleNamespace(next_step=0, restarts=0))
@@ -203,28 +244,38 @@ def test_credit_keeps_owed_updates_within_max_behind_despite_stale_receipts(
         worst = max(worst, owed)
         busy += owed >= rate
         updates += min(owed, rate)
+        if t % 500 == 250:
+            checkpoint = (total, updates, {i: SimpleNamespace(**vars(a))
+                                           for i, a in accounts.items()})
         if t % 5 == 0:
-            headroom = max(0, max_behind + updates - total)
-            credit = ledger.allocate(list(range(n_actors)), accounts, headroom,
-                                     max_behind // n_actors)
+            payload = ledger.receipts(
+                incarnation=incarnation, updates=updates, owed_updates=owed,
+                headroom=max(0, max_behind + updates - total), budget=max_behind,
+                live=list(range(n_actors)), accounts=accounts).encode()
             last_receipt = max(last_receipt, t + int(rng.integers(1, receipt_delay + 1)))
-            receipts.append((last_receipt, {
-                i: (accounts[i].next_step if i in accounts else 0) + c
-                for i, c in credit.items()}))
-        for r in [r for r in receipts if r[0] <= t]:
-            receipts.remove(r)
-            for i, lim in r[1].items():
-                limit[i] = lim
-        for i in range(n_actors):
-            k = min(int(rng.integers(0, 8)), limit[i] - steps[i])
+            in_transit.append((last_receipt, payload))
+        for r in [r for r in in_transit if r[0] <= t]:
+            in_transit.remove(r)
+            msg = decode_receipts(r[1])
+            for i, th in enumerate(throttles):
+                th.on_receipts(msg, sent[i], float(t))
+        for i, th in enumerate(throttles):
+            k = 0  # steps taken this tick, pending in the open batch
+            for _ in range(int(rng.integers(0, 8))):
+                if th.held(sent[i], k):
+                    break
+                k += 1
             if k > 0:
                 last_arrival[i] = max(last_arrival[i], t + int(rng.integers(1, batch_delay + 1)))
-                batches.append((last_arrival[i], i, steps[i], k))
-                steps[i] += k
+                batches.append((last_arrival[i], i, sent[i], k))
+                sent[i] += k
     assert worst <= max_behind
-    assert min(steps) > 0.15 * updates, "an actor starved"
+    assert min(sent) > 0.15 * updates, "an actor starved"
     if receipt_delay + batch_delay < max_behind / rate:
         assert busy > 0.95 * 6000, "the learner starved"
+    if restart_at is not None:
+        assert all(th.incarnations == 2 for th in throttles)
+        assert min(s - s0 for s, s0 in zip(sent, sent_at_restart)) > 0.1 * sum(sent) / 4
 
 
 def test_credit_ledger_caps_rebases_restarts_and_forgets_leavers():
@@ -249,20 +300,76 @@ def test_credit_ledger_caps_rebases_restarts_and_forgets_leavers():
     assert ledger.allocate([1, 2], accts, headroom=60, cap=60) == {1: 60, 2: 0}
 
 
-def test_receipts_carry_each_live_actors_credit(running, endpoint):
+def test_throttle_steps_within_credit_with_hysteresis_and_new_incarnations():
+    th = Throttle(3, batch_capacity=16, max_in_flight=0, credit_limited=True, now=0.0)
+    th.learner_joined(0)
+    assert th.held(0, 0), "no credit before the learner's first receipts"
+    assert not th.on_receipts(receipts({3: (0, 40)}, cap=40), sent=0, now=1.0)
+    assert (th.incarnations, th.last_receipt, th.chunk) == (1, 1.0, 16)  # min(batch, cap/2)
+    assert not th.held(0, 0) and not th.held(0, 39)  # credit for a chunk: steps on...
+    assert th.held(0, 40)  # ... up to next_step + credit
+    assert th.held(30, 0), "held: resumes only with credit for a whole chunk"
+    assert not th.held(24, 0) and not th.held(30, 0)  # ... then steps to the limit again
+    th.on_receipts(receipts({2: (5, 9)}), sent=40, now=2.0)  # no row of ours: no credit
+    assert (th.acked, th.limit) == (0, 0) and th.held(40, 0)
+    th.on_receipts(receipts({3: (40, 0)}, headroom=NO_LIMIT), sent=40, now=3.0)
+    assert th.limit is None and not th.held(10_000, 0)  # the learner sets no limit
+    # A restarted learner: its counts start from its checkpoint (next_step 10 < 100 sent),
+    # what was sent before it came up is not in flight; a True says take its weights.
+    assert th.on_receipts(receipts({3: (10, 5)}, incarnation=2), sent=100, now=4.0)
+    assert (th.incarnations, th.floor, th.confirmed, th.limit) == (2, 100, 100, 105)
+    # A learner count above ours (an earlier incarnation of this actor id): credit on top.
+    th.on_receipts(receipts({3: (500, 5)}, incarnation=2), sent=120, now=5.0)
+    assert th.limit == 125
+    limited = Throttle(0, 16, max_in_flight=64, credit_limited=False, now=0.0)
+    limited.on_receipts(receipts({0: (10, 0)}), sent=74, now=1.0)
+    assert not limited.held(74, 0) and limited.held(75, 0)  # 65 sent, unconfirmed
+    assert not Throttle(0, 16, 0, False, 0.0).active
+
+
+def test_receipts_carry_each_live_actors_credit(running):
     learner, actor, *_ = running
-    got: list[dict] = []
-    sub = actor.declare_subscriber(KEYS.metrics(RECEIPTS_COMPONENT),
-                                   lambda s: got.append(decode_metrics(s.payload.to_bytes()).values))
+    got: list[Receipts] = []
+    sub = actor.declare_subscriber(KEYS.receipts,
+                                   lambda s: got.append(decode_receipts(s.payload.to_bytes())))
     token = declare_alive(actor, KEYS, "actor", 7)
     try:
-        wait_until(lambda: got and "actor7_credit" in got[-1])
-        values = got[-1]
+        wait_until(lambda: got and got[-1].of(7)[1] > 0)
+        r = got[-1]
         cfg = learner.cfg.learner
         budget = cfg.warmup_steps + cfg.max_behind / cfg.utd_ratio
-        assert values["actors_alive"] == 1 and values["headroom"] == budget
-        assert values["actor7_credit"] == values["credit_cap"] == budget
-        assert values["incarnation"] == learner.incarnation
+        assert r.actors_alive == 1 and r.headroom == budget
+        assert r.of(7) == (0, budget) and r.credit_cap == budget
+        assert r.incarnation == learner.incarnation
     finally:
         token.undeclare()
         sub.undeclare()
+
+
+def test_an_actor_takes_the_learners_receipts_and_ignores_malformed_ones(running, endpoint):
+    """A real Actor (its env a stand-in: no steps are taken) on its own session: receipts
+    that are not valid are counted and ignored in the Zenoh callback; the learner's own
+    give it its credit."""
+    learner, other, *_ = running
+    env = SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (14,)),
+                          action_space=gym.spaces.Box(-1, 1, (2,)), close=lambda: None)
+    session = open_session(config(endpoint), "actor")
+    agent = Actor(config(endpoint), 5, session, env=env)
+    pub = other.declare_publisher(KEYS.receipts)
+    try:
+        wire = msgpack.unpackb(receipts({5: (0, 3)}).encode())
+        forged = [b"", b"\x00junk", Metrics("learner-receipts", {"actor5_credit": 9}).encode(),
+                  msgpack.packb({**wire, "credit": {**wire["credit"], "data": bytes(8)[:4]}}),
+                  msgpack.packb({**wire, "headroom": -7})]
+        time.sleep(0.5)  # the actor's subscription reaches the router
+        for payload in forged:
+            pub.put(payload)
+        wait_until(lambda: agent.stats.receipts_rejected == len(forged))
+        budget = learner.credit_budget()
+        wait_until(lambda: agent.throttle.limit == budget)
+        assert agent.throttle.incarnation == learner.incarnation
+        assert agent.stats.learner_alive and agent.stats.learner_incarnations == 1
+    finally:
+        pub.undeclare()
+        agent.close()
+        session.close()

@@ -65,7 +65,7 @@ about 12 MB of 64-row batches, seconds of a 4-actor run."""
 _IDLE_SLEEP_S = 0.005
 
 _KIND_SCHEMA = {"transitions": "transitions", "episodes": "episode", "metrics": "metrics",
-                "weights": "weights", "camera": "depth_request"}
+                "weights": "weights", "receipts": "receipts", "camera": "depth_request"}
 """Message TYPE expected on each key kind, which fixes the schema of its channel."""
 
 

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from protocol.codec import DTYPES, NAME_PATTERN, PROTOCOL_VERSION
-from protocol.messages import MESSAGE_TYPES, NO_POLICY, OUTCOMES, Message
+from protocol.messages import MESSAGE_TYPES, NO_LIMIT, NO_POLICY, OUTCOMES, Message
 
 JSONSCHEMA = "jsonschema"
 """``schema.encoding`` of every schema the recorder writes."""
@@ -39,6 +39,7 @@ _CONSTRAINTS: dict[tuple[str, str], dict[str, Any]] = {
     ("depth_reply", "model_ms"): {"type": "number", "minimum": 0},
     ("weights", "algo"): {"type": "string", "minLength": 1, "maxLength": 64},
     ("metrics", "component"): {"type": "string", "pattern": f"^{NAME_PATTERN}$"},
+    ("receipts", "headroom"): {"type": "integer", "minimum": NO_LIMIT},
 }
 """Field constraints of MESSAGES.md beyond the type (``(TYPE, field) -> schema``); every
 other int field is >= 0, as :func:`protocol.codec.check_int` requires by default."""
