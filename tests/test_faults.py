@@ -345,7 +345,7 @@ def test_hostile_input_to_the_depth_service(router, depth_weights):
 
         rng = np.random.default_rng(3)
         malformed = [rng.bytes(int(n)) for n in rng.integers(1, 3000, 10)] + [
-            b"", msgpack.packb([1, 2]), msgpack.packb(dict(wire, v=2), use_bin_type=True),
+            b"", msgpack.packb([1, 2]), msgpack.packb(dict(wire, v=99), use_bin_type=True),
             msgpack.packb(dict(wire, type="transitions"), use_bin_type=True),
             msgpack.packb(dict(wire, rgb=dict(wire["rgb"], dtype="<f4")), use_bin_type=True),
             b"\x00" * (65 * 2 ** 20)]
