@@ -196,7 +196,7 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
 
     e, n = cfg, cfg.actors.batch_size
     rng = np.random.default_rng(0)
-    o = obs_dim(cfg)
+    o = obs_dim(cfg.env.n_beams)
     batch = TransitionBatch(
         actor_id=7, seq=3, first_step=3 * n, policy_version=np.full(n, 1200),
         obs=rng.random((n, o), dtype=np.float32), action=rng.uniform(-1, 1, (n, 2)).astype(

@@ -100,7 +100,7 @@ class Learner:
         lc = cfg.learner
         torch.set_num_threads(lc.threads)
         torch.manual_seed(cfg.run.seed)
-        self.obs_dim = obs_dim(cfg)
+        self.obs_dim = obs_dim(cfg.env.n_beams)
         self.agent: Agent = make_agent(cfg, self.obs_dim, ACT_DIM)
         self.buffer = ReplayBuffer(lc.replay_capacity, self.obs_dim, ACT_DIM, seed=cfg.run.seed)
         self.ingest = Ingest(self.keys, self.buffer)

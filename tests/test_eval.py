@@ -73,11 +73,11 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
 
     cfg = RunConfig()
     cfg.env.obs = "camera"
-    agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
+    agent = make_agent(cfg, obs_dim(cfg.env.n_beams), ACT_DIM, device="cpu")
     path = save_checkpoint(checkpoint_path(tmp_path, 0), agent, None, {"env_steps": 0}, cfg)
     policy, found, env = load_policy(str(tmp_path))  # the run folder: newest checkpoint
     assert found == path and env["obs"] == "camera"
-    x = np.random.default_rng(0).uniform(-1, 1, (5, obs_dim(cfg.env))).astype(np.float32)
+    x = np.random.default_rng(0).uniform(-1, 1, (5, obs_dim(cfg.env.n_beams))).astype(np.float32)
     expected = agent.export_policy(cfg.hash(), version=0)
     for row in x:
         np.testing.assert_allclose(policy.act(row, deterministic=True),
@@ -151,7 +151,7 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     cfg = RunConfig()
     for updates in (0, 100):  # two different untrained policies
         torch.manual_seed(updates)
-        agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
+        agent = make_agent(cfg, obs_dim(cfg.env.n_beams), ACT_DIM, device="cpu")
         agent.updates = updates
         save_checkpoint(checkpoint_path(tmp_path, updates), agent, None, {}, cfg)
     out, exported = tmp_path / "sel.json", tmp_path / "best.npz"

@@ -130,8 +130,8 @@ def test_learner_sigkill_restarts_from_its_checkpoint(router, tmp_path):
 
 def restore(cfg, path: Path) -> dict:
     """What a learner restored from ``path`` holds (read in this process)."""
-    agent = make_agent(cfg, obs_dim(cfg), 2)
-    buffer = ReplayBuffer(cfg.learner.replay_capacity, obs_dim(cfg), ACT_DIM)
+    agent = make_agent(cfg, obs_dim(cfg.env.n_beams), 2)
+    buffer = ReplayBuffer(cfg.learner.replay_capacity, obs_dim(cfg.env.n_beams), ACT_DIM)
     state = load_checkpoint(path, agent, buffer, restore_rng=False)
     optim = agent.state_dict()["optims"]["critic"]
     return {"updates": agent.updates, "buffer_size": len(buffer),

@@ -62,7 +62,7 @@ def test_parse_inverts_every_builder():
              k.transitions(2**63 - 1): ("transitions", 2**63 - 1),
              k.weights_latest: ("weights_latest", None),
              k.depth_infer: ("depth_infer", None), k.episodes(0): ("episodes", 0),
-             k.receipts: ("receipts", None),
+             k.receipts: ("receipts", None), k.camera(3): ("camera", 3),
              k.metrics("depth"): ("metrics", "depth"),
              k.alive("actor", 4): ("alive", ("actor", 4)),
              k.alive("learner", "main"): ("alive", ("learner", "main"))}
