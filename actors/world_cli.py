@@ -18,12 +18,16 @@ import textwrap
 
 import numpy as np
 
+from actors.layouts import room_layout
+from actors.scenario import ScenarioError, box_corners
+from actors.scenario_reader import load_scenario
+from actors.sim import GuiUnavailableError, NavWorld
+from deploy.runtime.cli_args import add_config_arguments
 from deploy.runtime.config import load_config
+from protocol.camera import beam_angles, beam_columns
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from deploy.runtime.cli_args import add_config_arguments
-
     sub = parser.add_subparsers(dest="action", required=True)
     show = sub.add_parser("show", help="draw a world to a PNG file")
     show.add_argument("world", help="built-in world (env1, env2, eval1, eval2), scenario file, "
@@ -47,7 +51,6 @@ def draw_map(ax, scn, beams: Beams | None = None) -> None:
     ``beams`` = (x, y, yaw, angles, ranges) it also draws those rays from (x, y)."""
     from matplotlib.patches import Circle, Polygon, Rectangle
 
-    from actors.scenario import box_corners
 
     hx, hy = scn.half_extent
     ax.add_patch(Rectangle((-hx, -hy), 2 * hx, 2 * hy, color=scn.floor_color[:3], alpha=0.35,
@@ -105,8 +108,6 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.scenario_reader import load_scenario
-    from actors.sim import NavWorld
 
     cfg = load_config(config, overrides or [])
     if world == ROOMS:
@@ -133,8 +134,6 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
 def _show_rooms(out: str, seed: int, grid: int, camera: bool, gui: bool) -> None:
     import matplotlib.pyplot as plt
 
-    from actors.layouts import room_layout
-    from actors.scenario import ScenarioError
 
     if camera or gui:
         raise ScenarioError("rooms: --camera / --gui need a fixed world; save a layout or "
@@ -152,8 +151,6 @@ def _show_rooms(out: str, seed: int, grid: int, camera: bool, gui: bool) -> None
 
 def _start_view(sim) -> tuple[np.ndarray, np.ndarray, tuple]:
     """Camera frame, true depth and the camera's pseudo-laser beams at the start pose."""
-    from protocol.camera import beam_angles
-
     s, cfg = sim.scenario.start, sim.cfg
     rgb, depth = sim.render_camera(s.x, s.y, s.yaw)
     eye = sim.camera_eye(s.x, s.y, s.yaw)
@@ -165,7 +162,6 @@ def _camera_figure(scn, cfg, rgb: np.ndarray, depth: np.ndarray, beams: tuple):
     """Map with the camera's beams | camera frame | ground-truth depth (Fig. 2 layout)."""
     import matplotlib.pyplot as plt
 
-    from protocol.camera import beam_columns
 
     fig = plt.figure(figsize=(12, 5.2))
     draw_map(fig.add_subplot(1, 3, 1), scn, beams)
@@ -187,9 +183,6 @@ def _camera_figure(scn, cfg, rgb: np.ndarray, depth: np.ndarray, beams: tuple):
 
 
 def run(args: argparse.Namespace) -> int:
-    from actors.scenario import ScenarioError
-    from actors.sim import GuiUnavailableError
-
     try:
         show(args.world, args.out, camera=args.camera, gui=args.gui, config=args.config,
              overrides=args.overrides, seed=args.seed, grid=args.grid)

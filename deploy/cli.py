@@ -15,6 +15,7 @@ import threading
 from typing import Any, Sequence
 
 from deploy.runtime.cli_args import add_config_arguments  # noqa: F401  (re-exported)
+from deploy.runtime.config import ConfigError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -72,7 +73,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"zenav {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(rest)
-    from deploy.runtime.config import ConfigError
 
     # A SIGTERM unwinds like Ctrl-C, through every ``finally`` and ``with``: a command
     # that started children (``zenav eval``'s depth service) stops them. Long-running

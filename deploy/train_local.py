@@ -22,12 +22,14 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 
+import actors  # noqa: F401  (registers the env id)
+from deploy.runtime.config import RunConfig, load_config
 from learner import make_agent
 from learner.replay import ReplayBuffer
-from deploy.runtime.config import RunConfig, load_config
 
 ENV_ID = "zenav/Nav-v0"
 
@@ -35,10 +37,6 @@ ENV_ID = "zenav/Nav-v0"
 def make_env(cfg: RunConfig, world: str, obs: str):
     """``zenav/Nav-v0`` (``import actors`` registers it; imported here only, so that
     importing the learner package never pulls in the simulator)."""
-    import gymnasium as gym
-
-    import actors  # noqa: F401  (registers the env id)
-
     return gym.make(ENV_ID, world=world, obs=obs, config=cfg)
 
 

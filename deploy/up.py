@@ -21,10 +21,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from actors.process import limit_threads, run_actor
 from deploy.progress import ProgressDisplay
-from deploy.supervisor import Supervisor
 from deploy.runtime.cli_args import add_config_arguments
 from deploy.runtime.config import RunConfig, load_config
+from deploy.runtime.session import (
+    AliveWatcher,
+    free_tcp_endpoint,
+    open_session,
+    start_router,
+    stop_on_signals,
+)
+from deploy.supervisor import Supervisor
+from depth_service.service import run_depth_service
+from learner.checkpoint import CheckpointError, checkpoint_counters, latest_checkpoint
+from learner.ingest import Ingest
+from learner.process import run_learner
+from protocol.keys import Keys
+from protocol.messages import ProtocolError, decode_episode, decode_metrics
+from recorder.reader import load_transitions
+from recorder.recorder import run_recorder
 
 log = logging.getLogger("zenav.up")
 
@@ -94,9 +110,6 @@ class RunTotals:
 
 
 def _listen(totals: RunTotals, session, cfg: RunConfig) -> list:
-    from protocol.keys import Keys
-    from protocol.messages import ProtocolError, decode_episode, decode_metrics
-
     keys = Keys(cfg.run.name)
 
     def on_metrics(sample) -> None:
@@ -138,16 +151,6 @@ def run(args: argparse.Namespace) -> int:
 def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = None,
            quiet: bool = False) -> int:
     """Run the whole system until ``steps`` env steps (or a signal); 0 on success."""
-    from actors.process import limit_threads, run_actor
-    from learner.process import run_learner
-    from recorder.reader import load_transitions
-    from deploy.runtime.session import (
-        free_tcp_endpoint,
-        open_session,
-        start_router,
-        stop_on_signals,
-    )
-
     run_dir = Path(cfg.run.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     kept = keep_previous_leg(run_dir, _mcap_path(cfg) if cfg.recorder.enabled else None)
@@ -178,12 +181,8 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
         sup.add("learner", run_learner, toml, str(run_dir), False, load_transitions,
                 restart=True)
         if cfg.recorder.enabled:
-            from recorder.recorder import run_recorder
-
             sup.add("recorder", run_recorder, toml, str(_mcap_path(cfg)))
         if cfg.env.obs == "camera" and cfg.camera.depth_backend == "service":
-            from depth_service.service import run_depth_service
-
             sup.add("depth", run_depth_service, toml)
         # Actors publish only once the learner (and recorder) listen: nothing is lost.
         _wait_for_roles(monitor, cfg, sup, [n for n in ("learner", "recorder", "depth")
@@ -246,9 +245,6 @@ def _wait_for_roles(session, cfg: RunConfig, sup: Supervisor, roles: list[str],
                     timeout_s: float = 120.0) -> None:
     """Block until every role in ``roles`` holds its liveliness token; a child that
     dies meanwhile or a time-out raises RuntimeError naming it."""
-    from protocol.keys import Keys
-    from deploy.runtime.session import AliveWatcher
-
     watcher = AliveWatcher(session, Keys(cfg.run.name))
     deadline = time.monotonic() + timeout_s
     try:
@@ -300,9 +296,6 @@ def resumed_accounting(run_dir: Path) -> dict[str, int]:
     """The learner's accounting in the checkpoint this run resumes from (its counters
     go on from there), so that the summary counts this run alone; empty for a fresh run
     or an unreadable checkpoint (which the learner then reports when it fails on it)."""
-    from learner.checkpoint import CheckpointError, checkpoint_counters, latest_checkpoint
-    from learner.ingest import Ingest
-
     path = latest_checkpoint(run_dir)
     if path is None:
         return {}

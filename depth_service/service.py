@@ -50,9 +50,16 @@ import numpy as np
 import torch
 import zenoh
 
+from deploy.runtime.config import RunConfig, config_from_toml
+from deploy.runtime.session import (
+    declare_alive,
+    metrics_publisher,
+    open_session,
+    role_stop_event,
+)
 from depth_service.model import DepthNet
+from depth_service.monodepth2_io import load_configured_model
 from depth_service.pseudo_laser import PseudoLaser
-from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (
     DepthReply,
@@ -61,7 +68,6 @@ from protocol.messages import (
     ProtocolError,
     decode_depth_request,
 )
-from deploy.runtime.session import declare_alive, metrics_publisher, role_stop_event
 
 log = logging.getLogger("zenav.depth")
 
@@ -412,10 +418,6 @@ def run_depth_service(config_toml: str, handle_sigint: bool = False) -> None:
     Under ``zenav up`` SIGINT is ignored (the launcher stops its children with SIGTERM,
     in order); ``zenav depth`` alone passes ``handle_sigint=True``.
     """
-    from depth_service.monodepth2_io import load_configured_model
-    from deploy.runtime.config import config_from_toml
-    from deploy.runtime.session import open_session
-
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
     stop = role_stop_event(handle_sigint)

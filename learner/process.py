@@ -50,6 +50,17 @@ from typing import Any
 import torch
 import zenoh
 
+from deploy.runtime.config import RunConfig, config_from_toml
+from deploy.runtime.session import (
+    ROUTER_WAIT_S,
+    AliveWatcher,
+    declare_alive,
+    metrics_publisher,
+    open_session,
+    receipts_publisher,
+    role_stop_event,
+    weights_publisher,
+)
 from learner import make_agent
 from learner.agent import Agent
 from learner.checkpoint import (
@@ -62,18 +73,14 @@ from learner.checkpoint import (
 from learner.credit import CreditLedger
 from learner.ingest import Ingest
 from learner.replay import ReplayBuffer, ReplayError
-from deploy.runtime.config import RunConfig
 from protocol.keys import Keys
 from protocol.messages import (
-    NO_LIMIT, NO_POLICY, Metrics, PolicyWeights, Receipts, TransitionBatch,
-)
-from deploy.runtime.session import (
-    ROUTER_WAIT_S,
-    AliveWatcher,
-    declare_alive,
-    metrics_publisher,
-    receipts_publisher,
-    weights_publisher,
+    NO_LIMIT,
+    NO_POLICY,
+    Metrics,
+    PolicyWeights,
+    Receipts,
+    TransitionBatch,
 )
 from protocol.spaces import ACT_DIM, obs_dim
 
@@ -350,9 +357,6 @@ def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False,
 
     ``load_transitions(path)`` reads ``learner.warm_start``'s recorded batches (the
     launcher passes the recorder's reader: the learner itself reads no log format)."""
-    from deploy.runtime.config import config_from_toml
-    from deploy.runtime.session import open_session, role_stop_event
-
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)
     stop = role_stop_event(handle_sigint)

@@ -16,9 +16,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from PIL import Image  # Pillow comes with matplotlib; only image channels need it
 
-from protocol.camera import beam_angles
 from deploy.runtime.config import RunConfig
+from protocol.camera import beam_angles
 from protocol.messages import DepthRequest, EpisodeStats, Metrics
 
 WORLD_FRAME = "world"
@@ -103,8 +104,6 @@ def compressed_image(time_ns: int, frame: DepthRequest, fmt: str = "jpeg",
                      quality: int = 85) -> dict[str, Any]:
     """foxglove.CompressedImage of a camera frame (``frame.rgb`` (H, W, 3) uint8) encoded
     as ``fmt`` (``jpeg`` or ``png``) with Pillow; ``data`` is base64, as the schema says."""
-    from PIL import Image  # Pillow comes with matplotlib; only image channels need it
-
     buf = io.BytesIO()
     image = Image.fromarray(np.ascontiguousarray(frame.rgb), mode="RGB")
     if fmt == "jpeg":

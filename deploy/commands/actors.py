@@ -20,7 +20,17 @@ import socket
 import threading
 import time
 
+from actors.process import limit_threads, run_actor
 from deploy.commands.common import add_role_arguments, role_config
+from deploy.runtime.session import (
+    ROUTER_WAIT_S,
+    AliveWatcher,
+    declare_alive,
+    open_session,
+    stop_on_signals,
+)
+from deploy.supervisor import Supervisor
+from protocol.keys import Keys
 
 log = logging.getLogger("zenav.actors")
 
@@ -58,9 +68,6 @@ def auto_first_id(hostname: str, count: int, taken: set[int], claimed: set[int])
 def claim_first_id(session, cfg, count: int, hostname: str | None = None):
     """Choose this machine's block (:func:`auto_first_id` against the live tokens) and
     claim it; returns ``(first_id, claim token)`` (keep the token while the actors run)."""
-    from protocol.keys import Keys
-    from deploy.runtime.session import AliveWatcher, declare_alive
-
     keys = Keys(cfg.run.name)
     watcher = AliveWatcher(session, keys)
     try:
@@ -75,10 +82,6 @@ def claim_first_id(session, cfg, count: int, hostname: str | None = None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from actors.process import limit_threads, run_actor
-    from deploy.supervisor import Supervisor
-    from deploy.runtime.session import ROUTER_WAIT_S, open_session, stop_on_signals
-
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)
     if args.count is not None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import secrets
 import shutil
 import subprocess
 import tempfile
@@ -105,8 +106,6 @@ def make_leaf(out: Path, role: str, sans: list[str], days: int) -> None:
 
 
 def _serial() -> int:
-    import secrets
-
     return secrets.randbits(63) | 1
 
 

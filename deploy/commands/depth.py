@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 
 from deploy.commands.common import add_role_arguments, role_config
+from deploy.runtime.config import apply_table
+from depth_service.service import run_depth_service
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,9 +22,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from depth_service.service import run_depth_service
-    from deploy.runtime.config import apply_table
-
     cfg = role_config(args)
     table = {"device": args.device, "weights": args.weights, "max_batch": args.max_batch,
              "threads": args.threads}

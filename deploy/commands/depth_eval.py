@@ -28,8 +28,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from actors.dataset import render_depth_dataset
+from actors.scenario_reader import load_scenario
+from actors.world_cli import draw_map
 from deploy.cli import add_config_arguments
+from deploy.runtime.config import load_config
+from depth_service.losses import range_metrics
+from depth_service.model import predict_depth
+from depth_service.monodepth2_io import load_configured_model, load_depth_weights
+from depth_service.pseudo_laser import PseudoLaser
+from depth_service.train import evaluate_depth
+from protocol.camera import beam_angles
 
 TARGETS = {"mae_m": 0.15, "abs_rel": 0.10, "image_abs_rel": 0.10}
 EVAL_SEED_OFFSET = 2_000_003  # eval poses never coincide with depth-train's seeds
@@ -56,14 +67,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from actors.dataset import render_depth_dataset
-    from depth_service.losses import range_metrics
-    from depth_service.monodepth2_io import load_configured_model, load_depth_weights
-    from depth_service.train import evaluate_depth
-    from deploy.runtime.config import load_config
-
     started = time.perf_counter()
     cfg = load_config(args.config, args.overrides)
     if args.threads:
@@ -120,8 +123,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _pseudo_laser(model, rgb: np.ndarray, cfg, band: int, chunk: int = 32) -> np.ndarray:
     """Ranges (N, n) through the service's own path (:class:`PseudoLaser`)."""
-    from depth_service.pseudo_laser import PseudoLaser
-
     e = cfg
     laser = PseudoLaser(model, e.camera.hfov_deg, e.env.n_beams, e.laser.range_min_m, e.laser.range_max_m,
                         band=band, columns_per_beam=e.camera.columns_per_beam)
@@ -137,10 +138,6 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from actors.scenario_reader import load_scenario
-    from actors.world_cli import draw_map
-    from depth_service.model import predict_depth
-    from protocol.camera import beam_angles
 
     e = cfg
     rows = [int(i) for k in range(len(data["world_names"]))

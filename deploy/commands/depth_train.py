@@ -21,7 +21,18 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from actors.dataset import (
+    load_dataset,
+    render_depth_dataset,
+    save_dataset,
+    training_worlds,
+)
 from deploy.cli import add_config_arguments
+from deploy.runtime.config import load_config
+from depth_service.monodepth2_io import save_depth_checkpoint
+from depth_service.train import evaluate_depth, train_depth
 
 DEFAULT_OUT = "runs/depth/depth.pt"
 
@@ -60,8 +71,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _frames(args: argparse.Namespace, cfg, worlds: list, seed: int) -> tuple[dict, float]:
     """Training frames (from the --dataset cache when it is there) and render seconds."""
-    from actors.dataset import load_dataset, render_depth_dataset, save_dataset
-
     cache = Path(args.dataset) if args.dataset else None
     if cache is not None and cache.is_file():
         data = load_dataset(cache, cfg)
@@ -75,13 +84,6 @@ def _frames(args: argparse.Namespace, cfg, worlds: list, seed: int) -> tuple[dic
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from actors.dataset import render_depth_dataset, training_worlds
-    from depth_service.monodepth2_io import save_depth_checkpoint
-    from depth_service.train import evaluate_depth, train_depth
-    from deploy.runtime.config import load_config
-
     started = time.perf_counter()
     cfg = load_config(args.config, args.overrides)
     seed = cfg.run.seed if args.seed is None else args.seed

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 
 from deploy.commands.common import add_role_arguments, role_config
+from learner.process import run_learner
+from recorder.reader import load_transitions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,9 +20,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from learner.process import run_learner
-    from recorder.reader import load_transitions
-
     cfg = role_config(args)
     if args.run_dir:
         cfg.run.run_dir = args.run_dir

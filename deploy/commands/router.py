@@ -13,6 +13,7 @@ import signal
 import threading
 
 from deploy.commands.common import add_role_arguments, role_config
+from deploy.runtime.session import start_router, stop_on_signals, zenoh_config
 
 log = logging.getLogger("zenav.router")
 
@@ -22,8 +23,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from deploy.runtime.session import start_router, stop_on_signals, zenoh_config
-
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)
     listen = cfg.zenoh.listen or None  # None: the config file's, else loopback
