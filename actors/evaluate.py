@@ -179,7 +179,8 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
         shortest = float(sum(shortest_route_m(load_scenario(world))))
     return {
         "world": world, "obs": cfg.env.obs, "algo": policy.algo,
-        "policy_version": policy.version, "config_hash": policy.config_hash,
+        "lineage": policy.lineage, "policy_version": policy.version,
+        "config_hash": policy.config_hash,
         "runs": [{k: v for k, v in asdict(r).items() if k != "path"} for r in results],
         "n_runs": len(results),
         "finished_destinations_mean": mean("finished_destinations"),
@@ -232,27 +233,6 @@ def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str 
     plt.close(fig)
 
 
-SENSOR_KEYS = ("obs", "n_beams", "fov_deg", "laser_rays_per_beam", "range_min_m",
-               "range_max_m", "camera_width", "camera_height", "camera_hfov_deg",
-               "camera_columns_per_beam", "camera_memory_s", "camera_clear_min_m")
-"""``[env]`` keys that shape what a policy sees: an evaluation uses its training run's
-(a policy trained on 5 rays per beam, or another camera, sees other numbers on the
-defaults), unless the user sets them."""
-
-
-def apply_sensor(cfg: RunConfig, trained: dict[str, Any], keep: set[str] = frozenset()
-                 ) -> dict[str, Any]:
-    """Set ``cfg.env``'s :data:`SENSOR_KEYS` to the training run's values (``trained``:
-    its ``[env]`` table, possibly partial), except those in ``keep`` (the user's own);
-    returns the keys that changed, with their new values."""
-    changed = {}
-    for key in SENSOR_KEYS:
-        if key in trained and key not in keep and getattr(cfg.env, key) != trained[key]:
-            setattr(cfg.env, key, type(getattr(cfg.env, key))(trained[key]))
-            changed[key] = trained[key]
-    return changed
-
-
 def eval_config(cfg: RunConfig) -> RunConfig:
     """The evaluation settings on top of a run config: sensor noise and start jitter
     (so runs differ by seed) unless the config already sets them."""
@@ -264,9 +244,7 @@ def eval_config(cfg: RunConfig) -> RunConfig:
 
 
 __all__ = [
-    "SENSOR_KEYS",
     "RunResult",
-    "apply_sensor",
     "eval_config",
     "evaluate",
     "plot_runs",

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from deploy.runtime.config import RunConfig
+from deploy.runtime.policy_spec import spec_mismatch
 from protocol.keys import Keys
 from protocol.messages import (
     NO_POLICY,
@@ -225,6 +226,9 @@ class Actor:
             if (policy.obs_dim, policy.act_dim) != (self.obs_dim, self.act_dim):
                 raise PolicyError(f"policy spec obs {policy.obs_dim} / act {policy.act_dim} "
                                   f"does not fit this env ({self.obs_dim} / {self.act_dim})")
+            if mismatch := spec_mismatch(policy, self.cfg):  # same sizes, other sensor
+                raise PolicyError("policy spec differs from this actor's configuration: "
+                                  + "; ".join(mismatch))
         except (ProtocolError, PolicyError) as exc:
             self.stats.weights_rejected += 1
             log.warning("actor %d: rejected weights: %s", self.id, exc)

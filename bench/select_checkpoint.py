@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.export:
         # zenav eval's own loader: whatever it validated (checkpoint or policy file)
         from deploy.commands.eval import load_policy
-        policy, _, _ = load_policy(best["checkpoint"])
+        policy, _ = load_policy(best["checkpoint"])
         policy.save(args.export)
         result["exported"] = args.export
     text = json.dumps(result, indent=2)

@@ -207,7 +207,7 @@ def encoded_sizes(cfg, actors: int = 100) -> dict[str, int]:
     sizes = {"transition_batch": len(batch.encode()), "transitions_per_batch": n}
     for algo in ("sac", "ddpg"):
         cfg.learner.algo = algo
-        policy = make_agent(cfg, o, ACT_DIM).export_policy(cfg.hash(), version=1200)
+        policy = make_agent(cfg, o, ACT_DIM).export_for(cfg, version=1200)
         sizes[f"weights_{algo}"] = len(PolicyWeights.from_exported(policy, 1200).encode())
     cfg.learner.algo = "sac"
     ingest = Ingest(Keys(cfg.run.name), ReplayBuffer(1000, o, ACT_DIM))

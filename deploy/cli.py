@@ -37,6 +37,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    "pseudo-laser and depth accuracy on the evaluation worlds"),
     "distill": ("deploy.commands.distill",
                 "teach a camera policy to drive like a laser policy (DAgger)"),
+    "upgrade-policy": ("deploy.commands.upgrade_policy",
+                       "give a zenav-policy/1 file its sensor / action spec"),
     "certs": ("deploy.commands.certs", "make a CA and per-role TLS certificates"),
 }
 

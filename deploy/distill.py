@@ -12,7 +12,10 @@ behaviour cloning on the teacher's own paths never sees.
 
 Both policies share the observation layout (10 ranges, goal distance and bearing, last
 action; ``actors.env.NavEnv``), so the teacher's label for a student state is the
-teacher's action on the same observation with the ranges replaced by the laser's.
+teacher's action on the same observation with the ranges replaced by the laser's: the
+world's laser as the run configuration sets it, which must be the teacher's (its spec),
+as must the action mapping (:func:`check_teacher`). Every round's student carries the
+configuration's spec and the lineage ``DAgger from <teacher> into <student>``.
 
 Readable top to bottom: :func:`collect` (one worker's rollouts), :func:`fit` (the
 regression), :func:`distill` (the loop).
@@ -31,6 +34,7 @@ import numpy as np
 import torch
 
 from deploy.runtime.config import RunConfig
+from deploy.runtime.policy_spec import spec_from_config, spec_settings
 from protocol.policy import ExportedPolicy
 
 
@@ -176,19 +180,49 @@ def fit(student: ExportedPolicy, obs: np.ndarray, target: np.ndarray, settings: 
     return net.export(student.version + 1), loss_mean
 
 
+def check_teacher(teacher: ExportedPolicy, student: ExportedPolicy, config: RunConfig) -> None:
+    """ValueError unless ``teacher`` can label ``student``'s states in the run ``config``
+    sets up: the same observation and action sizes, and a laser teacher whose laser
+    (beams, field of view, rays, range limits) and action mapping are the configured ones."""
+    if teacher.obs_dim != student.obs_dim or teacher.act_dim != student.act_dim:
+        raise ValueError(f"teacher ({teacher.obs_dim} obs, {teacher.act_dim} actions) and "
+                         f"student ({student.obs_dim}, {student.act_dim}) differ in shape")
+    if teacher.observation is None or teacher.action is None:
+        raise ValueError("the teacher has no observation / action spec (a zenav-policy/1 "
+                         "policy); zenav upgrade-policy writes one")
+    if teacher.observation.source != "laser":
+        raise ValueError(f"the teacher is a {teacher.observation.source} policy; its "
+                         "labels are actions on the laser, so it must be a laser policy")
+    laser = _shared(spec_settings(teacher.observation, teacher.action))
+    configured = _shared(spec_settings(*spec_from_config(config)))
+    differ = [f"{k}: teacher {v!r}, run {configured[k]!r}" for k, v in laser.items()
+              if configured[k] != v]
+    if differ:
+        raise ValueError("the teacher's laser or action mapping is not the run's (the "
+                         "student's spec and --set): " + "; ".join(differ))
+
+
+def _shared(settings: dict[str, Any]) -> dict[str, Any]:
+    """The settings a teacher and its camera student must share: all but the source and
+    the camera."""
+    return {k: v for k, v in settings.items() if k != "env.obs" and not k.startswith("camera.")}
+
+
 def distill(teacher: ExportedPolicy, student: ExportedPolicy, config: RunConfig,
             settings: DistillSettings,
-            on_round: Callable[[dict[str, Any], ExportedPolicy], None] | None = None
-            ) -> ExportedPolicy:
+            on_round: Callable[[dict[str, Any], ExportedPolicy], None] | None = None,
+            lineage: str = "") -> ExportedPolicy:
     """Run DAgger; returns the final student. ``config`` is the student's camera run
     configuration (its world, random layouts and sensor); ``on_round(stats, student)``
     is called after every refit (progress, checkpoints). ``stats``: ``round``, ``beta``,
     ``samples`` (aggregated so far), ``events`` (this round's arrivals, collisions,
     time-outs), ``mse_before`` (the last round's student on every state so far),
-    ``mse_after`` (the refit's last epoch) and ``minibatches``."""
-    if teacher.obs_dim != student.obs_dim or teacher.act_dim != student.act_dim:
-        raise ValueError(f"teacher ({teacher.obs_dim} obs, {teacher.act_dim} actions) and "
-                         f"student ({student.obs_dim}, {student.act_dim}) differ in shape")
+    ``mse_after`` (the refit's last epoch) and ``minibatches``. The rounds' students
+    carry ``config``'s spec and ``lineage`` (default: ``DAgger from <the teacher's
+    lineage>``). ValueError from :func:`check_teacher`."""
+    check_teacher(teacher, student, config)
+    student = student.with_spec(*spec_from_config(config),
+                                lineage=lineage or f"DAgger from {teacher.lineage}")
     rng = np.random.default_rng(settings.seed)
     obs_all, target_all = [], []
     ctx = mp.get_context("spawn")

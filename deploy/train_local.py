@@ -142,7 +142,7 @@ def _train(cfg: RunConfig, steps: int, progress: bool, world: str, obs: str,
     result: dict[str, Any] = {
         "curve": curve, "train": {**_attempt_stats(total), "episodes": episodes},
         "steps": steps, "updates": agent.updates, "wall_s": wall,
-        "env_steps_per_s": steps / wall, "policy": agent.export_policy(cfg.hash())}
+        "env_steps_per_s": steps / wall, "policy": agent.export_for(cfg)}
     if eval_steps > 0:
         eval_rng = np.random.default_rng(seed + 1)
         result["eval"] = {

@@ -2,7 +2,8 @@
 
 The core is usable alone: build an agent with :func:`learner.make_agent`, feed it
 minibatches from :class:`learner.replay.ReplayBuffer`, export its actor with
-``agent.export_policy()``. ``deploy.train_local`` runs env + learner in one process.
+``agent.export_for(cfg)`` (with the run's sensor / action spec). ``deploy.train_local``
+runs env + learner in one process.
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
 An :class:`Agent` is updated from minibatches (``ReplayBuffer.sample_torch`` output),
 acts from numpy observations, exports its actor as a :class:`protocol.policy.ExportedPolicy`
-and round-trips through ``state_dict`` for checkpoints.
+(with the run's observation / action spec: :meth:`Agent.export_for`) and round-trips
+through ``state_dict`` for checkpoints.
 
 Host syncs: ``update`` never calls ``.item()``; it returns detached 0-d tensors and adds
 them to a running sum on the device. :meth:`Agent.metrics` syncs once and returns the
@@ -20,6 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from deploy.runtime.config import RunConfig
+from deploy.runtime.policy_spec import run_lineage, spec_from_config
 from learner.optim import FusedAdam
 from protocol.policy import ExportedPolicy
 
@@ -72,7 +75,19 @@ class Agent(ABC):
 
     @abstractmethod
     def export_policy(self, config_hash: str = "", version: int | None = None) -> ExportedPolicy:
-        """The actor alone, as numpy weights (``version`` defaults to ``updates``)."""
+        """The actor alone, as numpy weights (``version`` defaults to ``updates``), without
+        a spec: :meth:`export_for` is what files and broadcasts carry."""
+
+    def export_for(self, cfg: RunConfig, version: int | None = None,
+                   config_hash: str | None = None, lineage: str | None = None
+                   ) -> ExportedPolicy:
+        """The actor with the spec of the run ``cfg`` configures (its sensor and action
+        mapping), stamped with ``cfg.hash()`` (or ``config_hash``) and
+        :func:`~deploy.runtime.policy_spec.run_lineage` (or ``lineage``)."""
+        policy = self.export_policy(cfg.hash() if config_hash is None else config_hash,
+                                    version=version)
+        return policy.with_spec(*spec_from_config(cfg),
+                                lineage=run_lineage(cfg) if lineage is None else lineage)
 
     def reset_noise(self) -> None:
         """Restart stateful exploration noise (an episode start); a no-op by default."""

@@ -218,8 +218,9 @@ def _check_spec(path: Path, theirs: dict[str, Any], mine: dict[str, Any]) -> Non
 
 def policy_from_checkpoint(path: str | Path) -> tuple[ExportedPolicy, RunConfig]:
     """The deterministic-acting policy stored in a checkpoint, exported as the learner
-    would at that point (``ExportedPolicy``, version = its update count), and the run
-    configuration it was trained with. Evaluates intermediate checkpoints of a run."""
+    would at that point (``ExportedPolicy``, version = its update count, the spec of its
+    stored configuration), and the run configuration it was trained with. Evaluates
+    intermediate checkpoints of a run."""
     from learner import make_agent
     from deploy.runtime.config import ConfigError, apply_table
 
@@ -234,4 +235,4 @@ def policy_from_checkpoint(path: str | Path) -> tuple[ExportedPolicy, RunConfig]
     agent = make_agent(cfg, int(spec["obs_dim"]), int(spec["act_dim"]), device="cpu")
     _restore(path, state, agent, None, restore_rng=False)
     # the hash of the run as it was trained (today's defaults may have new keys)
-    return agent.export_policy(state["config_hash"], version=agent.updates), cfg
+    return agent.export_for(cfg, version=agent.updates, config_hash=state["config_hash"]), cfg

@@ -260,7 +260,7 @@ class Learner:
 
     def broadcast(self) -> None:
         """Publish the current policy (version = update count) on ``weights``."""
-        policy = self.agent.export_policy(self.cfg.hash(), version=self.agent.updates)
+        policy = self.agent.export_for(self.cfg, version=self.agent.updates)
         payload = PolicyWeights.from_exported(policy, self.agent.updates).encode()
         with self._policy_lock:
             self._last_policy = payload
@@ -375,7 +375,7 @@ class Learner:
                     break
         self.update(min(self.owed_updates(), 10_000))
         path = self.checkpoint()
-        policy = self.agent.export_policy(self.cfg.hash(), version=self.agent.updates)
+        policy = self.agent.export_for(self.cfg, version=self.agent.updates)
         policy.save(self.run_dir / "policy.npz")
         final = self.metrics(0.0, final=True)
         final["updates_per_s_mean"] = rate

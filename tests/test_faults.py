@@ -137,7 +137,7 @@ def restore(cfg, path: Path) -> dict:
     return {"updates": agent.updates, "buffer_size": len(buffer),
             "received": int(state["counters"]["actor.0.received"]),
             "adam_steps": int(torch.stack(optim["steps"]).max()),
-            "policy": agent.export_policy().to_arrays()[0]}
+            "policy": agent.export_policy().weights}
 
 
 def test_router_restart_every_role_reconnects(tmp_path):

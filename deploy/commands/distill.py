@@ -3,8 +3,10 @@
     zenav distill --teacher laser-env2-sector --student camera-env2-sector \\
         --world env2 --set randomisation.random_layouts=0.75 --out runs/distill
 
-The student starts from ``--student`` (a camera policy; its sensor settings are used)
-and sees the depth network's pseudo-laser, run in each worker process. Every round
+The student starts from ``--student`` (a camera policy; the sensor and action mapping
+of its file are used, except keys given with ``--set``) and sees the depth network's
+pseudo-laser, run in each worker process; the teacher's laser must be the one this
+configures (its labels are its actions on that laser). Every round
 writes ``OUT/round-K.npz``, appends its statistics to ``OUT/distill.json`` (drawn in
 ``OUT/distill.png``) and updates ``OUT/summary.json`` (as ``zenav up`` does); the last
 round is also ``OUT/policy.npz``, ready for ``zenav eval``. See
@@ -29,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--teacher", required=True,
                         help="laser policy to imitate: file, shipped name, checkpoint or run")
     parser.add_argument("--student", required=True,
-                        help="camera policy to start from (its sensor settings are used)")
+                        help="camera policy to start from (its spec is used)")
     parser.add_argument("--world", default="env2", help="training world (default env2)")
     parser.add_argument("--out", required=True, help="folder for the rounds' policies")
     parser.add_argument("--depth", choices=("service", "oracle", "raycast"), default="service",
@@ -50,20 +52,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from actors.evaluate import apply_sensor
     from deploy.commands.eval import load_policy
-    from deploy.distill import DistillSettings, distill
+    from deploy.distill import DistillSettings, check_teacher, distill
+    from deploy.runtime.policy_spec import apply_policy_spec
 
     for name in ("iterations", "steps", "epochs", "jobs"):
         if getattr(args, name) < 1:
             raise SystemExit(f"zenav distill: --{name} must be >= 1, got {getattr(args, name)}")
     if not 0.0 <= args.beta <= 1.0:
         raise SystemExit(f"zenav distill: --beta must be in [0, 1], got {args.beta}")
-    teacher, teacher_path, _ = load_policy(args.teacher)
-    student, student_path, student_env = load_policy(args.student)
+    teacher, teacher_path = load_policy(args.teacher)
+    student, student_path = load_policy(args.student)
     cfg = load_config(args.config, args.overrides)
-    apply_sensor(cfg, student_env or {}, keys_set(args.overrides, "env"))
+    apply_policy_spec(cfg, student, keys_set(args.overrides))
     cfg.env.obs, cfg.env.world, cfg.camera.depth_backend = "camera", args.world, args.depth
+    try:
+        check_teacher(teacher, student, cfg)
+    except ValueError as exc:
+        raise SystemExit(f"zenav distill: {exc}") from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = DistillSettings(iterations=args.iterations, steps=args.steps, beta=args.beta,
@@ -94,10 +100,17 @@ def run(args: argparse.Namespace) -> int:
               f"samples, action mse {stats['mse_before']:.4f} -> {stats['mse_after']:.4f}, "
               f"events {stats['events']}", flush=True)
 
-    distill(teacher, student, cfg, settings, on_round=on_round)
+    distill(teacher, student, cfg, settings, on_round=on_round,
+            lineage=f"DAgger from {_name(args.teacher)} into {_name(args.student)}")
     print(f"wrote {out / 'policy.npz'}: zenav eval --policy {out / 'policy.npz'} "
           "--world eval1", flush=True)
     return 0
+
+
+def _name(policy: str) -> str:
+    """A policy argument as the lineage names it: a shipped name as is, a file or run
+    folder by its name (no machine's absolute path in a policy file)."""
+    return Path(policy).name
 
 
 def plot_rounds(rounds: list[dict], path: Path) -> None:

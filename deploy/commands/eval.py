@@ -2,6 +2,12 @@
 
     zenav eval --policy laser-env2 --world eval1 --runs 5 --json eval.json --plot eval.png
 
+The policy is driven with the sensor and action mapping its file records (its spec:
+``env.obs``, ``env.n_beams``, ``laser.*``, ``camera.*``, ``robot.v_min`` / ``v_max`` /
+``w_max`` / ``control_dt_s``; ``deploy.runtime.policy_spec``), except keys the user sets
+with ``--set`` (or ``--obs``). A ``zenav-policy/1`` file has no spec: it is read from the
+``config.toml`` of the run folder it lies in, else the command says how to upgrade it.
+
 In camera mode the pseudo-laser comes from the real depth service: this command starts
 a loopback router and the service (``zenav depth``) for the evaluation, as ``zenav up``
 does, unless ``--depth oracle`` asks for the ground-truth depth row instead.
@@ -11,11 +17,14 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from deploy.runtime.cli_args import add_config_arguments
 from deploy.runtime.config import keys_set, load_config
+
+if TYPE_CHECKING:
+    from protocol.policy import ExportedPolicy
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,9 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=int, default=5, help="runs (seeds seed..seed+runs-1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first run")
     parser.add_argument("--obs", choices=("laser", "camera"),
-                        help="observation source (default: the policy's training run's; "
-                        "its other sensor settings, actors.evaluate.SENSOR_KEYS, are used "
-                        "too unless --set)")
+                        help="observation source (default: the policy's; its other sensor "
+                        "and action settings come from the policy file too unless --set)")
     parser.add_argument("--depth", choices=("service", "oracle", "raycast"), default="service",
                         help="camera mode: the depth network service, ground-truth depth, "
                              "or its ranges cast as rays (fast, no image)")
@@ -40,19 +48,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from actors.evaluate import apply_sensor, eval_config, evaluate, plot_runs
+    from actors.evaluate import eval_config, evaluate, plot_runs
+    from deploy.runtime.policy_spec import apply_policy_spec
 
-    policy, path, trained_env = load_policy(args.policy)
+    policy, path = load_policy(args.policy)
     cfg = eval_config(load_config(args.config, args.overrides))
-    changed = apply_sensor(cfg, trained_env or {},
-                           keys_set(args.overrides, "env") | ({"obs"} if args.obs else set()))
+    changed = apply_policy_spec(cfg, policy,
+                                keys_set(args.overrides) | ({"env.obs"} if args.obs else set()))
     if args.obs:
         cfg.env.obs = args.obs
-    shown = {k: v for k, v in changed.items() if k != "obs"}
+    shown = {k: v for k, v in changed.items() if k != "env.obs"}
     if shown:
-        print("the policy's training sensor: " + ", ".join(f"env.{k} = {v}"
-                                                         for k, v in shown.items()))
+        print("the policy's spec: " + ", ".join(f"{k} = {v}" for k, v in shown.items()))
     cfg.camera.depth_backend = args.depth
+    print(f"policy: {policy.lineage}")
     print(f"evaluating {path.name} ({policy.algo}, version {policy.version}) on "
           f"{args.world}, {cfg.env.obs} observations, {args.runs} runs", flush=True)
     if cfg.env.obs == "camera" and args.depth == "service":
@@ -76,10 +85,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def load_policy(spec: str):
-    """(policy, path, the ``[env]`` settings it was trained with or None) from a policy
-    file, a shipped name, a checkpoint (``.pt``) or a run folder (the newer of its
-    ``policy.npz`` and its newest checkpoint)."""
+def load_policy(spec: str) -> tuple[ExportedPolicy, Path]:
+    """(policy with its spec, path) from a policy file, a shipped name, a checkpoint
+    (``.pt``: the spec of its stored configuration) or a run folder (the newer of its
+    ``policy.npz`` and its newest checkpoint); SystemExit with the reason otherwise."""
     from actors.evaluate import resolve_policy
     from protocol.policy import ExportedPolicy, PolicyError
 
@@ -98,30 +107,34 @@ def load_policy(spec: str):
     if path.suffix == ".pt":
         from learner.checkpoint import CheckpointError, policy_from_checkpoint
         try:
-            policy, trained = policy_from_checkpoint(path)
+            policy, _ = policy_from_checkpoint(path)
         except CheckpointError as exc:
             raise SystemExit(f"zenav eval: {exc}") from None
-        return policy, path, asdict(trained.env)
+        return policy, path
     try:
         path = resolve_policy(path)
-        return ExportedPolicy.load(path), path, _trained_env(path)
+        policy = ExportedPolicy.load(path)
     except PolicyError as exc:
         raise SystemExit(f"zenav eval: {exc}") from None
+    return (policy if policy.observation is not None else _spec_from_run(policy, path)), path
 
 
-def _trained_env(policy_path: Path) -> dict | None:
-    """The ``[env]`` settings a policy file was trained with: its run folder's
-    ``config.toml`` (``policy.npz`` of a ``zenav up`` run), else the ``sensor`` (and
-    ``obs``) of the record beside a shipped policy (``<name>.json``); None if neither."""
-    run_config = policy_path.parent / "config.toml"
-    if run_config.exists():
-        return asdict(load_config(run_config).env)
-    meta = policy_path.with_suffix(".json")
-    if meta.exists():
-        record = json.loads(meta.read_text())
-        trained = {**record.get("sensor", {}), "obs": record.get("obs")}
-        return {k: v for k, v in trained.items() if v is not None}
-    return None
+def _spec_from_run(policy: ExportedPolicy, path: Path) -> ExportedPolicy:
+    """A ``zenav-policy/1`` file's spec, from the ``config.toml`` of the run folder it
+    lies in (``zenav up`` and ``zenav distill`` write one beside their policies)."""
+    from deploy.runtime.policy_spec import spec_from_config, training_config
+
+    run_config = path.parent / "config.toml"
+    if not run_config.exists():
+        raise SystemExit(
+            f"zenav eval: {path} is a zenav-policy/1 file, which does not record the sensor "
+            "and action mapping it was trained with, and there is no config.toml beside it. "
+            f"Write a zenav-policy/2 copy from its training run's configuration: zenav "
+            f"upgrade-policy {path} --config RUN_DIR/config.toml --out NEW.npz (or name the "
+            "keys it was trained with: --set laser.rays_per_beam=5 ...)")
+    return policy.with_spec(*spec_from_config(training_config(run_config)),
+                            lineage=f"{policy.algo.upper()}, a zenav-policy/1 file (spec "
+                                    f"from {run_config.name} beside it)")
 
 
 def _with_depth_service(cfg, policy, args):

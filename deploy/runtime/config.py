@@ -369,11 +369,11 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
-def keys_set(overrides: typing.Sequence[str] | None, section: str) -> set[str]:
-    """The keys of ``section`` that ``--set`` overrides name (``["env.obs=camera"]`` ->
-    ``{"obs"}`` for ``"env"``): the user's own, which defaults taken from elsewhere (a
-    policy's training sensor) must not replace."""
-    return {key for sec, key, _ in map(parse_override, overrides or ()) if sec == section}
+def keys_set(overrides: typing.Sequence[str] | None) -> set[str]:
+    """The ``section.key`` names that ``--set`` overrides name (``["env.obs=camera"]`` ->
+    ``{"env.obs"}``): the user's own, which settings taken from elsewhere (a policy
+    file's spec) must not replace."""
+    return {f"{sec}.{key}" for sec, key, _ in map(parse_override, overrides or ())}
 
 
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> RunConfig:
