@@ -6,8 +6,10 @@ parts of a resumed run); ``zenav eval --policy <name>`` then finds it.
 
 RUN_DIR is a ``zenav up`` run folder after ``bench/reproduce.sh`` evaluated it
 (``policy.npz``, ``summary.json``, ``command.txt``, ``curve.png``, ``eval-*.json``). The
-JSON record keeps how the policy was made (command, steps, updates, wall clock, lost
-transitions, machine) and its evaluation summary.
+policy file carries its own spec (sensor, action mapping, lineage). The JSON record keeps
+how it was made (command, steps, updates, wall clock, lost transitions, machine), its
+evaluation summary and ``reference_run``: the first eval1 run's exact figures, which
+``tests/test_shipped_policies.py`` drives again and compares.
 """
 
 from __future__ import annotations
@@ -36,18 +38,22 @@ def record(run: Path, name: str, note: str) -> dict:
            "transitions_lost": summary["transitions_lost"],
            "machine": f"{os.cpu_count()}-core {platform.machine()} CPU, no GPU",
            "eval": {}}
-    if (run / "config.toml").exists():  # what the policy sees: zenav eval uses the same
-        from actors.evaluate import SENSOR_KEYS
-        from deploy.runtime.config import load_config
-
-        env = load_config(run / "config.toml").env
-        rec["sensor"] = {k: getattr(env, k) for k in SENSOR_KEYS if k != "obs"}
     for ev in sorted(run.glob("eval-*.json")):
         data = json.loads(ev.read_text())
         rec["eval"][ev.stem.removeprefix("eval-")] = {k: data[k] for k in EVAL_KEYS}
+        if ev.stem == "eval-eval1":
+            rec["reference_run"] = reference_run(name, data["runs"][0])
     if note:
         rec["note"] = note
     return rec
+
+
+def reference_run(name: str, run: dict) -> dict:
+    """One evaluation run's figures as ``tests/test_shipped_policies.py`` reads them: run
+    i of an evaluation from seed 0 is the single run of ``--seed i --runs 1``."""
+    return {"world": "eval1", "seed": run["seed"],
+            "command": f"zenav eval --policy {name} --world eval1 --runs 1 --seed {run['seed']}",
+            "run": run}
 
 
 def main(argv: list[str] | None = None) -> int:

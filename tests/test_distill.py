@@ -1,6 +1,7 @@
 """DAgger distillation (``deploy.distill``, ``zenav distill``): the teacher's labels are
-the laser policy's actions on the laser at the student's pose, a refit moves the student
-onto them, and a short run writes a policy ``zenav eval`` can drive."""
+the laser policy's actions on the laser at the student's pose (the teacher's own laser,
+checked), a refit moves the student onto them, and a short run writes policies that
+carry the run's spec and their lineage, which ``zenav eval`` drives."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from actors.env import NavEnv
 from actors.evaluate import resolve_policy, shipped_policies
 from deploy.distill import DistillSettings, distill, fit, teacher_observation
 from deploy.runtime.config import RunConfig
+from deploy.runtime.policy_spec import spec_from_config
 from protocol.policy import ExportedPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,11 +31,10 @@ def shipped(name: str) -> ExportedPolicy:
     return ExportedPolicy.load(resolve_policy(name))
 
 
-def camera_config(**env) -> RunConfig:
+def camera_config(random_layouts: float = 0.0) -> RunConfig:
     cfg = RunConfig()
     cfg.env.obs, cfg.camera.depth_backend, cfg.laser.rays_per_beam = "camera", "raycast", 5
-    for key, value in env.items():
-        setattr(cfg.env, key, value)
+    cfg.randomisation.random_layouts = random_layouts
     return cfg
 
 
@@ -92,15 +93,33 @@ def test_dagger_rounds_aggregate_the_students_states():
         assert type(r["events"]) is dict and all(v > 0 for v in r["events"].values())
     assert final is seen[-1][1]
     assert not np.array_equal(final.weights["mu.weight"], student.weights["mu.weight"])
+    # the rounds see what the run configures (here the camera's own beams, no memory)
+    observation, action = spec_from_config(camera_config())
+    assert (final.observation, final.action) == (observation, action)
+    assert final.observation != student.observation  # camera-env2-sector: 15 columns, 4 s
+    assert final.lineage == f"DAgger from {teacher.lineage}"
 
 
 def test_teacher_and_student_must_share_the_observation():
     teacher, student = shipped("laser-env2-sector"), shipped("camera-env2-sector")
     arrays, meta = teacher.to_arrays()
     arrays["hidden.0.weight"] = np.zeros((256, 20), np.float32)
-    wide = ExportedPolicy.from_arrays(arrays, {**meta, "obs_dim": 20})
+    wide = ExportedPolicy.from_arrays(arrays, {**meta, "obs_dim": 20, "observation": {
+        **meta["observation"], "n_beams": 16}})
+    settings = DistillSettings(iterations=1, steps=10)
     with pytest.raises(ValueError, match="differ in shape"):
-        distill(wide, student, camera_config(), DistillSettings(iterations=1, steps=10))
+        distill(wide, student, camera_config(), settings)
+    # the labels are the teacher's actions on the world's laser: it must be the teacher's
+    one_ray = camera_config()
+    one_ray.laser.rays_per_beam = 1
+    with pytest.raises(ValueError, match="laser.rays_per_beam: teacher 5, run 1"):
+        distill(teacher, student, one_ray, settings)
+    faster = camera_config()
+    faster.robot.v_max = 0.3
+    with pytest.raises(ValueError, match="robot.v_max: teacher 0.22, run 0.3"):
+        distill(teacher, student, faster, settings)
+    with pytest.raises(ValueError, match="must be a laser policy"):
+        distill(student, student, camera_config(), settings)
 
 
 def zenav_distill(tmp_path, *args: str) -> subprocess.CompletedProcess:
@@ -108,6 +127,13 @@ def zenav_distill(tmp_path, *args: str) -> subprocess.CompletedProcess:
         [sys.executable, "-m", "deploy.cli", "distill", "--teacher", "laser-env2-sector",
          "--student", "camera-env2-sector", "--out", str(tmp_path / "out"), *args],
         cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+
+
+def test_zenav_distill_checks_the_teacher_before_it_starts(tmp_path):
+    proc = zenav_distill(tmp_path, "--set", "laser.rays_per_beam=3")
+    assert proc.returncode != 0 and not (tmp_path / "out").exists()
+    assert "zenav distill: the teacher's laser" in proc.stderr
+    assert "laser.rays_per_beam: teacher 5, run 3" in proc.stderr
 
 
 def test_zenav_distill_writes_a_policy_that_zenav_eval_drives(tmp_path):
@@ -121,7 +147,10 @@ def test_zenav_distill_writes_a_policy_that_zenav_eval_drives(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["env_steps"] == 100 and summary["obs"] == "camera" and summary["wall_s"] > 0
     assert (out / "distill.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # the run folder's config.toml carries the student's camera sensor to zenav eval
+    # the round's file carries the student's camera sensor (4 s memory) to zenav eval
+    policy = ExportedPolicy.load(out / "policy.npz")
+    assert policy.lineage == "DAgger from laser-env2-sector into camera-env2-sector"
+    assert policy.observation == shipped("camera-env2-sector").observation
     report = tmp_path / "eval.json"
     proc = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "eval", "--policy", str(out / "policy.npz"),

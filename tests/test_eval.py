@@ -41,6 +41,7 @@ def test_eval_on_a_shipped_policy(tmp_path):
                 "min_clearance_m_mean"):
         assert key in report
     assert len(report["runs"]) == report["n_runs"] == 2
+    assert report["lineage"].startswith("SAC on env2")  # the policy file's
     for run in report["runs"]:
         assert 0 <= run["finished_destinations"] <= run["destinations"] == 6
         assert 0.0 < run["travel_time_s"] <= 400.0  # eval1's time limit
@@ -72,25 +73,26 @@ def test_policy_from_a_checkpoint_acts_like_the_agent(tmp_path):
     from protocol.spaces import ACT_DIM, obs_dim
 
     cfg = RunConfig()
-    cfg.env.obs = "camera"
-    agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
+    cfg.env.obs, cfg.camera.memory_s = "camera", 4.0
+    agent = make_agent(cfg, obs_dim(cfg.env.n_beams), ACT_DIM, device="cpu")
     path = save_checkpoint(checkpoint_path(tmp_path, 0), agent, None, {"env_steps": 0}, cfg)
-    policy, found, env = load_policy(str(tmp_path))  # the run folder: newest checkpoint
-    assert found == path and env["obs"] == "camera"
-    x = np.random.default_rng(0).uniform(-1, 1, (5, obs_dim(cfg.env))).astype(np.float32)
-    expected = agent.export_policy(cfg.hash(), version=0)
+    policy, found = load_policy(str(tmp_path))  # the run folder: newest checkpoint
+    expected = agent.export_for(cfg, version=0)
+    assert found == path and policy.meta() == expected.meta()  # the stored config's spec
+    assert policy.observation.source == "camera" and policy.observation.camera.memory_s == 4.0
+    x = np.random.default_rng(0).uniform(-1, 1, (5, obs_dim(cfg.env.n_beams))).astype(np.float32)
     for row in x:
         np.testing.assert_allclose(policy.act(row, deterministic=True),
                                    expected.act(row, deterministic=True), atol=1e-6)
     expected.save(tmp_path / "policy.npz")  # a finished run folder: its exported policy
-    _, found, env = load_policy(str(tmp_path))
-    assert found == tmp_path / "policy.npz" and env is None  # no config.toml beside it
+    policy, found = load_policy(str(tmp_path))
+    assert found == tmp_path / "policy.npz" and policy.meta() == expected.meta()
     # a resumed run still training: the policy.npz of its last leg is older than its
     # newest checkpoint, which is what the run folder evaluates
     newer = save_checkpoint(checkpoint_path(tmp_path, 100), agent, None, {"env_steps": 0}, cfg)
     past = (tmp_path / "policy.npz").stat().st_mtime - 60
     os.utime(tmp_path / "policy.npz", (past, past))
-    _, found, _ = load_policy(str(tmp_path))
+    _, found = load_policy(str(tmp_path))
     assert found == newer
     with pytest.raises(SystemExit, match="no shipped policy"):
         load_policy(str(tmp_path / "missing.npz"))
@@ -110,31 +112,86 @@ def test_eval_on_validation_routes(tmp_path, world):
     assert png[:4] == b"\x89PNG"
 
 
-def test_evaluation_uses_the_training_runs_sensor(tmp_path):
-    """A policy trained with other sensor settings (here 5 rays per laser beam) is
-    evaluated with them: from its run folder's config.toml, or a shipped record's
-    ``sensor``; a key the user sets wins."""
-    from actors.evaluate import apply_sensor, resolve_policy
-    from deploy.commands.eval import load_policy
-    from deploy.runtime.config import RunConfig
+def write_v1(policy, path: Path) -> None:
+    """``policy`` as a zenav-policy/1 file: the same weights, no spec."""
+    import numpy as np
 
-    trained = RunConfig()
-    trained.env.laser_rays_per_beam = 5
-    (tmp_path / "config.toml").write_text(trained.to_toml())
-    (tmp_path / "policy.npz").write_bytes(resolve_policy("laser-env2").read_bytes())
-    _, _, env = load_policy(str(tmp_path))
+    arrays, meta = policy.to_arrays()
+    old = {k: v for k, v in meta.items() if k not in ("observation", "action", "lineage")}
+    with open(path, "wb") as f:
+        np.savez(f, **arrays, __meta__=np.frombuffer(
+            json.dumps({**old, "format": "zenav-policy/1"}).encode(), np.uint8))
+
+
+def test_evaluation_uses_the_policy_files_spec():
+    """A policy file carries its sensor and action mapping; zenav eval sets the run
+    configuration from it, except the keys the user sets."""
+    from deploy.commands.eval import load_policy
+    from deploy.runtime.config import RunConfig, keys_set
+    from deploy.runtime.policy_spec import apply_policy_spec
+
+    policy, _ = load_policy("laser-env2-sector")
     cfg = RunConfig()
-    assert apply_sensor(cfg, env) == {"laser_rays_per_beam": 5}
+    assert apply_policy_spec(cfg, policy) == {"laser.rays_per_beam": 5}
     assert cfg.laser.rays_per_beam == 5 and cfg.env.obs == "laser"
     mine = RunConfig()
-    mine.env.laser_rays_per_beam = 3
-    assert apply_sensor(mine, env, keep={"laser_rays_per_beam"}) == {}
-    assert mine.env.laser_rays_per_beam == 3
-    _, _, shipped = load_policy("laser-env2-sector")
-    assert shipped["laser_rays_per_beam"] == 5 and shipped["obs"] == "laser"
-    # zenav distill's policy keeps its own camera memory (8 s), read from its record
-    _, _, dagger = load_policy("camera-env2-dagger")
-    assert dagger["camera_memory_s"] == 8.0 and dagger["obs"] == "camera"
+    mine.laser.rays_per_beam, mine.robot.v_max = 3, 0.3
+    keep = keys_set(["laser.rays_per_beam=3", "robot.v_max=0.3"])
+    assert apply_policy_spec(mine, policy, keep) == {}
+    assert (mine.laser.rays_per_beam, mine.robot.v_max) == (3, 0.3)
+    assert apply_policy_spec(mine, policy) == {"laser.rays_per_beam": 5, "robot.v_max": 0.22}
+    # zenav distill's policy keeps its own camera memory (8 s); camera keys come with it
+    dagger, _ = load_policy("camera-env2-dagger")
+    cfg = RunConfig()
+    assert apply_policy_spec(cfg, dagger) == {"env.obs": "camera", "laser.rays_per_beam": 5,
+                                              "camera.columns_per_beam": 15,
+                                              "camera.memory_s": 8.0}
+    assert dagger.lineage.startswith("DAgger from laser-env2-sector into camera-env2-sector")
+
+
+def test_a_zenav_policy_1_file_takes_its_spec_from_its_run_or_is_upgraded(tmp_path):
+    """An old file (no spec) is driven with the config.toml of the run folder it lies in,
+    also one with the key names from before [env] was split; elsewhere zenav eval says
+    how to upgrade it, and zenav upgrade-policy writes a zenav-policy/2 copy."""
+    import numpy as np
+
+    from deploy.commands.eval import load_policy
+    from protocol.policy import ExportedPolicy
+
+    shipped = ExportedPolicy.load(resolve_policy("laser-env2-sector"))
+    run = tmp_path / "run"
+    run.mkdir()
+    write_v1(shipped, run / "policy.npz")
+    (run / "config.toml").write_text("[env]\nobs = \"laser\"\nlaser_rays_per_beam = 5\n"
+                                     "c_near = 0.0\n[robot]\nv_max = 0.2\n")
+    policy, _ = load_policy(str(run))
+    assert policy.observation == shipped.observation and policy.action.v_max == 0.2
+    assert "zenav-policy/1" in policy.lineage
+
+    lone = tmp_path / "lone.npz"
+    write_v1(shipped, lone)
+    with pytest.raises(SystemExit, match=r"zenav-policy/1 file.*zenav upgrade-policy"):
+        load_policy(str(lone))
+    upgraded = tmp_path / "upgraded.npz"
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "upgrade-policy", str(lone), "--config",
+         str(run / "config.toml"), "--set", "robot.v_max=0.22", "--lineage", "SAC on env2",
+         "--out", str(upgraded)], capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    policy, _ = load_policy(str(upgraded))
+    assert policy.meta() == {**shipped.meta(), "lineage": "SAC on env2"}
+    for name, w in shipped.weights.items():
+        assert policy.weights[name].tobytes() == w.tobytes()
+    assert np.load(upgraded)["mu.weight"].dtype == np.float32
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "upgrade-policy", str(upgraded), "--out",
+         str(tmp_path / "again.npz")], capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode != 0 and "already carries its spec" in proc.stderr
+    proc = subprocess.run(  # the spec must fit the weights: 12 beams are 16 observations
+        [sys.executable, "-m", "deploy.cli", "upgrade-policy", str(lone), "--set",
+         "env.n_beams=12", "--out", str(tmp_path / "wide.npz")], capture_output=True,
+        text=True, timeout=60, check=False)
+    assert proc.returncode != 0 and "12 beams make 16 observations" in proc.stderr
 
 
 def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
@@ -151,7 +208,7 @@ def test_select_checkpoint_picks_the_best_on_validation(tmp_path):
     cfg = RunConfig()
     for updates in (0, 100):  # two different untrained policies
         torch.manual_seed(updates)
-        agent = make_agent(cfg, obs_dim(cfg.env), ACT_DIM, device="cpu")
+        agent = make_agent(cfg, obs_dim(cfg.env.n_beams), ACT_DIM, device="cpu")
         agent.updates = updates
         save_checkpoint(checkpoint_path(tmp_path, updates), agent, None, {}, cfg)
     out, exported = tmp_path / "sel.json", tmp_path / "best.npz"
