@@ -47,6 +47,7 @@ import numpy as np
 
 from actors.throttle import Throttle
 from deploy.runtime.config import RunConfig
+from deploy.runtime.policy_spec import spec_mismatch
 from protocol.keys import Keys
 from protocol.messages import (
     NO_POLICY,
@@ -221,6 +222,9 @@ class Actor:
             if (policy.obs_dim, policy.act_dim) != (self.obs_dim, self.act_dim):
                 raise PolicyError(f"policy spec obs {policy.obs_dim} / act {policy.act_dim} "
                                   f"does not fit this env ({self.obs_dim} / {self.act_dim})")
+            if mismatch := spec_mismatch(policy, self.cfg):  # same sizes, other sensor
+                raise PolicyError("policy spec differs from this actor's configuration: "
+                                  + "; ".join(mismatch))
         except (ProtocolError, PolicyError) as exc:
             with self._lock:
                 self.stats.weights_rejected += 1
