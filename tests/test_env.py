@@ -263,7 +263,7 @@ def grid_path(scn, a, b, clearance: float = 0.3) -> list[tuple[float, float]]:
 def test_evaluation_routes_are_drivable(name):
     """A planner on the occupancy grid plus a pure-pursuit controller drives the whole
     route with the real physics: every destination, in order, without a collision. The
-    return then tells the straight-line length, as in DESIGN.md section 1."""
+    return then tells the straight-line length: (return - 6 r_arrive) / c_r."""
     env = NavEnv(name)
     try:
         _, info = env.reset(seed=0)
