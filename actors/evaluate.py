@@ -25,6 +25,12 @@ from typing import Any
 
 import numpy as np
 
+from actors.env import NavEnv
+from actors.layouts import room_route
+from actors.robot import body_outline
+from actors.route_planner import shortest_route_m
+from actors.scenario_reader import load_scenario
+from actors.world_cli import draw_map
 from deploy.runtime.config import RunConfig
 from protocol.policy import ExportedPolicy, PolicyError
 
@@ -104,7 +110,6 @@ def run_once(env, policy: ExportedPolicy, seed: int) -> RunResult:
 def body_clearance(scenario, path: list[tuple[float, float]], yaws: list[float]) -> float:
     """Closest approach (m) of the body's outline to the scenario's obstacles over the
     poses ``path`` (x, y in m) and ``yaws`` (rad)."""
-    from actors.robot import body_outline
     xy = np.asarray(path, dtype=np.float64)
     return float(scenario.clearance(body_outline(xy[:, 0], xy[:, 1], yaws)).min())
 
@@ -115,8 +120,6 @@ def evaluate(policy: ExportedPolicy, world: str, runs: int, cfg: RunConfig,
     """``runs`` runs of ``policy`` on ``world`` (``"rooms"`` or ``"offices"``: a new
     validation layout per run, :func:`validation_route`); returns the JSON report and
     the runs."""
-    from actors.env import NavEnv
-
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
 
@@ -157,8 +160,6 @@ def _print_run(r: RunResult, i: int, runs: int) -> None:
 def validation_route(seed: int, world: str = "rooms"):
     """The validation scenario of run seed ``seed`` on ``world`` (one of
     VALIDATION_WORLDS)."""
-    from actors.layouts import room_route
-
     if world not in VALIDATION_WORLDS:
         raise ValueError(f"{world!r} is not a validation world ({', '.join(VALIDATION_WORLDS)})")
     offices = world == "offices"
@@ -173,9 +174,6 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
 
     shortest = None  # the grid planner's route (a fixed world only)
     if world not in VALIDATION_WORLDS:
-        from actors.route_planner import shortest_route_m
-        from actors.scenario_reader import load_scenario
-
         shortest = float(sum(shortest_route_m(load_scenario(world))))
     return {
         "world": world, "obs": cfg.env.obs, "algo": policy.algo,
@@ -197,13 +195,11 @@ def report(results: list[RunResult], world: str, policy: ExportedPolicy,
 
 def plot_runs(results: list[RunResult], world: str, out: str | Path, title: str = "") -> None:
     """Top-down map with each run's path (one colour per run), collisions marked."""
-    import matplotlib
+    import matplotlib  # lazy: only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only when plotting
 
-    from actors.scenario_reader import load_scenario
-    from actors.world_cli import draw_map
 
     colours = plt.cm.tab10(np.arange(len(results)) % 10)
     if world in VALIDATION_WORLDS:  # one layout per run: a grid of maps

@@ -49,7 +49,7 @@ Beams = tuple[float, float, float, np.ndarray, np.ndarray]  # x, y, yaw, angles,
 def draw_map(ax, scn, beams: Beams | None = None) -> None:
     """Top-down map of a scenario on a matplotlib axis (metres, x right, y up). With
     ``beams`` = (x, y, yaw, angles, ranges) it also draws those rays from (x, y)."""
-    from matplotlib.patches import Circle, Polygon, Rectangle
+    from matplotlib.patches import Circle, Polygon, Rectangle  # lazy: only when plotting
 
 
     hx, hy = scn.half_extent
@@ -103,10 +103,10 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
          config: str | None = None, overrides: list[str] | None = None, seed: int = 0,
          grid: int = 1) -> None:
     """Write the picture of ``world`` to ``out`` (PNG)."""
-    import matplotlib
+    import matplotlib  # lazy: only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only when plotting
 
 
     cfg = load_config(config, overrides or [])
@@ -132,7 +132,7 @@ def show(world: str, out: str, camera: bool = False, gui: bool = False,
 
 
 def _show_rooms(out: str, seed: int, grid: int, camera: bool, gui: bool) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only when plotting
 
 
     if camera or gui:
@@ -160,7 +160,7 @@ def _start_view(sim) -> tuple[np.ndarray, np.ndarray, tuple]:
 
 def _camera_figure(scn, cfg, rgb: np.ndarray, depth: np.ndarray, beams: tuple):
     """Map with the camera's beams | camera frame | ground-truth depth (Fig. 2 layout)."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only when plotting
 
 
     fig = plt.figure(figsize=(12, 5.2))

@@ -33,8 +33,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from actors.env import NavEnv
 from deploy.runtime.config import RunConfig
 from deploy.runtime.policy_spec import spec_from_config, spec_settings
+from depth_service.monodepth2_io import load_configured_model
+from depth_service.pseudo_laser import PseudoLaser
 from protocol.policy import ExportedPolicy
 
 
@@ -73,9 +76,6 @@ class LocalDepth:
     pseudo-laser the depth service computes, without a router, for one env."""
 
     def __init__(self, cfg: RunConfig) -> None:
-        from depth_service.monodepth2_io import load_configured_model
-        from depth_service.pseudo_laser import PseudoLaser
-
         self.laser = PseudoLaser.from_config(load_configured_model(cfg.depth), cfg)
 
     def ranges(self, rgb: np.ndarray, depth_gt: np.ndarray | None = None) -> np.ndarray:
@@ -98,8 +98,6 @@ def collect(job: dict[str, Any]) -> dict[str, Any]:
     Returns ``obs`` float32 (N, obs_dim) student observations, ``target`` float32
     (N, act_dim) teacher actions, and the ``events`` counts (arrivals, collisions, time-outs).
     """
-    from actors.env import NavEnv
-
     torch.set_num_threads(1)
     cfg: RunConfig = job["config"]
     student = ExportedPolicy.from_arrays(*job["student"])

@@ -184,11 +184,11 @@ def panels(c: Curves, window: int = 20) -> list[tuple[str, list[Series]]]:
 def plot(path: str | Path, out: str | Path, window: int = 20) -> list[str]:
     """Write the learning curves of the log at ``path`` to the PNG ``out``; returns the
     titles of the panels drawn (ValueError when the log has nothing to plot)."""
-    import matplotlib
+    import matplotlib  # lazy: only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import EngFormatter
+    import matplotlib.pyplot as plt  # lazy: only when plotting
+    from matplotlib.ticker import EngFormatter  # lazy: only when plotting
 
     c = load_curves(path)
     ps = panels(c, window)

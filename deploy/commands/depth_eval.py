@@ -133,10 +133,10 @@ def plot_examples(path: str, model, data: dict[str, np.ndarray], pred_ranges: np
                   cfg, per_world: int = 2) -> None:
     """One row per example frame (``per_world`` per world, spread over the poses):
     camera frame, predicted disparity, true depth, top-down pseudo-laser vs laser."""
-    import matplotlib
+    import matplotlib  # lazy: only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only when plotting
 
 
     e = cfg

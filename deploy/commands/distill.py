@@ -20,13 +20,14 @@ import json
 import time
 from pathlib import Path
 
+from deploy.commands.eval import load_policy
+from deploy.distill import DistillSettings, check_teacher, distill
 from deploy.runtime.cli_args import add_config_arguments
 from deploy.runtime.config import keys_set, load_config
+from deploy.runtime.policy_spec import apply_policy_spec
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from deploy.distill import DistillSettings
-
     d = DistillSettings()
     parser.add_argument("--teacher", required=True,
                         help="laser policy to imitate: file, shipped name, checkpoint or run")
@@ -52,10 +53,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from deploy.commands.eval import load_policy
-    from deploy.distill import DistillSettings, check_teacher, distill
-    from deploy.runtime.policy_spec import apply_policy_spec
-
     for name in ("iterations", "steps", "epochs", "jobs"):
         if getattr(args, name) < 1:
             raise SystemExit(f"zenav distill: --{name} must be >= 1, got {getattr(args, name)}")
@@ -116,10 +113,10 @@ def _name(policy: str) -> str:
 def plot_rounds(rounds: list[dict], path: Path) -> None:
     """The student's action error against the teacher per round (before and after its
     refit), and how the rounds' training episodes ended."""
-    import matplotlib
+    import matplotlib  # lazy: only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only when plotting
 
     k = [r["round"] for r in rounds]
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))

@@ -16,12 +16,30 @@ does, unless ``--depth oracle`` asks for the ground-truth depth row instead.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from actors.depth_client import DepthServiceClient
+from actors.evaluate import eval_config, evaluate, plot_runs, resolve_policy
 from deploy.runtime.cli_args import add_config_arguments
 from deploy.runtime.config import keys_set, load_config
+from deploy.runtime.policy_spec import (
+    apply_policy_spec,
+    spec_from_config,
+    training_config,
+)
+from deploy.runtime.session import free_tcp_endpoint, open_session, start_router
+from deploy.supervisor import Supervisor
+from deploy.up import _wait_for_roles
+from depth_service.service import run_depth_service
+from learner.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    policy_from_checkpoint,
+)
+from protocol.policy import ExportedPolicy, PolicyError
 
 if TYPE_CHECKING:
     from protocol.policy import ExportedPolicy
@@ -48,9 +66,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from actors.evaluate import eval_config, evaluate, plot_runs
-    from deploy.runtime.policy_spec import apply_policy_spec
-
     policy, path = load_policy(args.policy)
     cfg = eval_config(load_config(args.config, args.overrides))
     changed = apply_policy_spec(cfg, policy,
@@ -89,13 +104,8 @@ def load_policy(spec: str) -> tuple[ExportedPolicy, Path]:
     """(policy with its spec, path) from a policy file, a shipped name, a checkpoint
     (``.pt``: the spec of its stored configuration) or a run folder (the newer of its
     ``policy.npz`` and its newest checkpoint); SystemExit with the reason otherwise."""
-    from actors.evaluate import resolve_policy
-    from protocol.policy import ExportedPolicy, PolicyError
-
     path = Path(spec)
     if path.is_dir():
-        from learner.checkpoint import latest_checkpoint
-
         # the newer of the two: a resumed run still training has the policy.npz of its
         # last leg and newer checkpoints
         exported, ckpt = path / "policy.npz", latest_checkpoint(path)
@@ -105,7 +115,6 @@ def load_policy(spec: str) -> tuple[ExportedPolicy, Path]:
                              "checkpoints/ckpt-*.pt")
         path = max(candidates, key=lambda c: c.stat().st_mtime)
     if path.suffix == ".pt":
-        from learner.checkpoint import CheckpointError, policy_from_checkpoint
         try:
             policy, _ = policy_from_checkpoint(path)
         except CheckpointError as exc:
@@ -122,8 +131,6 @@ def load_policy(spec: str) -> tuple[ExportedPolicy, Path]:
 def _spec_from_run(policy: ExportedPolicy, path: Path) -> ExportedPolicy:
     """A ``zenav-policy/1`` file's spec, from the ``config.toml`` of the run folder it
     lies in (``zenav up`` and ``zenav distill`` write one beside their policies)."""
-    from deploy.runtime.policy_spec import spec_from_config, training_config
-
     run_config = path.parent / "config.toml"
     if not run_config.exists():
         raise SystemExit(
@@ -139,15 +146,6 @@ def _spec_from_run(policy: ExportedPolicy, path: Path) -> ExportedPolicy:
 
 def _with_depth_service(cfg, policy, args):
     """Evaluate in camera mode with the depth service running in a child process."""
-    import copy
-
-    from actors.depth_client import DepthServiceClient
-    from actors.evaluate import evaluate
-    from deploy.supervisor import Supervisor
-    from deploy.up import _wait_for_roles
-    from depth_service.service import run_depth_service
-    from deploy.runtime.session import free_tcp_endpoint, open_session, start_router
-
     endpoint = free_tcp_endpoint()
     child = copy.deepcopy(cfg)
     child.zenoh.mode, child.zenoh.connect = "client", [endpoint]

@@ -14,6 +14,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from deploy.runtime.config import RunConfig, apply_table, parse_override
+from deploy.runtime.policy_spec import spec_from_config, spec_settings, training_config
+from protocol.policy import ExportedPolicy, PolicyError
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("policy", type=Path, help="a zenav-policy/1 file (.npz)")
@@ -27,10 +31,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from deploy.runtime.config import RunConfig, apply_table, parse_override
-    from deploy.runtime.policy_spec import spec_from_config, spec_settings, training_config
-    from protocol.policy import ExportedPolicy, PolicyError
-
     try:
         policy = ExportedPolicy.load(args.policy)
     except PolicyError as exc:
