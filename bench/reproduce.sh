@@ -143,7 +143,7 @@ $ZENAV depth-eval --frames "$FRAMES" --json "$OUT/depth-eval.json" --plot "$OUT/
   --no-progress
 
 if (( BENCH )); then
-  for b in learner_speed env_speed transport depth_service scan_memory; do
+  for b in learner_speed env_speed transport depth_service_speed; do
     echo "== bench/$b.py"
     $PY "bench/$b.py" | tail -1 > "$OUT/bench-$b.json"
   done

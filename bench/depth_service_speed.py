@@ -49,7 +49,7 @@ ratios (the two sides measured back to back). The model runs with ``--threads`` 
 (depth.threads, default 1); actors and Zenoh share the rest of the machine. Prints ONE
 JSON object. Usage::
 
-    python bench/depth_service.py [--seconds 1] [--rounds 5] [--models small resnet18]
+    python bench/depth_service_speed.py [--seconds 1] [--rounds 5] [--models small resnet18]
                                   [--zenoh-mode peer|client]
 """
 
