@@ -67,6 +67,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from actors.dataset import render_depth_dataset
+from actors.depth_client import DepthServiceClient
+from deploy.runtime.config import RunConfig, config_from_toml
+from deploy.runtime.session import free_tcp_endpoint, open_session, start_router
+from depth_service.model import build_depth_net
+from depth_service.monodepth2_io import load_configured_model
+from depth_service.pseudo_laser import PseudoLaser
+from depth_service.service import DepthService
+
 # Run as a script, this file's folder comes first on sys.path, and this file's name would
 # shadow the depth_service package: take the folder off (spawned children inherit it).
 _HERE = os.path.dirname(os.path.abspath(__file__))
@@ -85,10 +94,6 @@ def actor_process(cfg_toml: str, actor_id: int, frames: np.ndarray, commands: mp
     mean round trip ms, retries) of the answers that came in during the ``seconds`` after
     the warm-up: whole query cycles from the first such answer to the last; on None leave.
     Spawn target."""
-    from actors.depth_client import DepthServiceClient
-    from deploy.runtime.config import config_from_toml
-    from deploy.runtime.session import open_session
-
     cfg = config_from_toml(cfg_toml)
     session = open_session(cfg, "actor")
     client = DepthServiceClient(session, cfg, actor_id)
@@ -157,20 +162,11 @@ def probe_forward_s(laser, frames: np.ndarray, batch: int) -> float:
 
 
 def render_frames(cfg, n: int = 8) -> np.ndarray:
-    from actors.dataset import render_depth_dataset
-
     return render_depth_dataset(["eval1", "eval2"], n, cfg, seed=0, progress=False)["rgb"]
 
 
 def bench_model(name: str, seconds: float, threads: int, rounds: int,
                 zenoh_mode: str) -> dict[str, Any]:
-    from depth_service.model import build_depth_net
-    from depth_service.monodepth2_io import load_configured_model
-    from depth_service.pseudo_laser import PseudoLaser
-    from depth_service.service import DepthService
-    from deploy.runtime.config import RunConfig
-    from deploy.runtime.session import free_tcp_endpoint, open_session, start_router
-
     h, w = SIZES[name]
     cfg = RunConfig()
     cfg.run.name = f"bench-{name}"

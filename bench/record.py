@@ -35,11 +35,25 @@ import json
 import multiprocessing as mp
 import os
 import resource
+import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
+
+from deploy.runtime.session import (
+    free_tcp_endpoint,
+    start_router,
+    transitions_publisher,
+    wait_for,
+    wait_matching,
+)
+from protocol.keys import Keys
+from protocol.messages import TransitionBatch
+from recorder.inspection import inspect_log
+from recorder.reader import LogReader
+from recorder.recorder import Recorder
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -54,10 +68,6 @@ def _publisher(endpoint: str, actors: int, batch_size: int, control: mp.Queue,
     """Router + publishers. On ("go", seconds, rate): put batches round-robin over the
     actors' keys for that long, as fast as possible (rate None) or ``rate`` batches/s,
     then report ("sent", batches, rows, payload bytes)."""
-    from protocol.keys import Keys
-    from protocol.messages import TransitionBatch
-    from deploy.runtime.session import start_router, transitions_publisher, wait_matching
-
     router = start_router([endpoint])
     keys = Keys(RUN)
     pubs = [transitions_publisher(router, keys, a) for a in range(actors)]
@@ -107,9 +117,6 @@ def _cpu_s() -> float:
 
 def _measure(cfg: RunConfig, path: str, seconds: float, control: mp.Queue,
              done: mp.Queue) -> dict[str, float]:
-    from recorder.recorder import Recorder
-    from deploy.runtime.session import wait_for
-
     rec = Recorder(cfg, path).start()
     cpu0, t0 = _cpu_s(), time.monotonic()
     control.put(("go", seconds, None))
@@ -140,9 +147,6 @@ def _loss_window(cfg: RunConfig, path: str, seconds: float, rate: float, batch_s
     """How long a batch lives only in the recorder's memory (what a SIGKILL would lose):
     publish ``rate`` batches/s while polling the file on disk; at each poll the lag is
     now minus the send time of the newest batch already readable from the file."""
-    from recorder.reader import LogReader
-    from recorder.recorder import Recorder
-
     rec = Recorder(cfg, path).start()
     lags = []
     control.put(("go", seconds, rate))
@@ -162,10 +166,6 @@ def _loss_window(cfg: RunConfig, path: str, seconds: float, rate: float, batch_s
 def _zenav_up(run_dir: str, steps: int, actors: int, record: bool) -> dict[str, float]:
     """One ``zenav up`` run (laser, env2); its summary plus, when recording, the
     recorder's throughput and CPU share from the file."""
-    import subprocess
-
-    from recorder.inspection import inspect_log
-
     summary_path = os.path.join(run_dir, "bench_summary.json")
     cmd = [sys.executable, "-m", "deploy.cli", "up", "--obs", "laser", "--actors",
            str(actors), "--steps", str(steps), "--run-dir", run_dir, "--json", summary_path,
@@ -220,7 +220,6 @@ def main() -> None:
     ap.add_argument("--up-repeats", type=int, default=2)
     args = ap.parse_args()
 
-    from deploy.runtime.session import free_tcp_endpoint
 
     ctx = mp.get_context("spawn")
     endpoint = free_tcp_endpoint()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +65,6 @@ def _label(run: Path, summary: dict[str, Any] | None) -> str:
     """'camera SAC + Env-2 + random layouts 0.75', from the run's summary and config."""
     if not summary:
         return run.name
-    import tomllib
     conf = (tomllib.loads((run / "config.toml").read_text())
             if (run / "config.toml").exists() else {})
     env, algo = conf.get("env", {}), conf.get(summary["algo"], {})

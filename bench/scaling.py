@@ -42,10 +42,10 @@ def run_point(n: int, steps_per_actor: int, workdir: Path) -> dict:
 
 
 def plot(points: dict[int, dict], path: str) -> None:
-    import matplotlib
+    import matplotlib  # lazy: only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only when plotting
 
     ns = sorted(points)
     rates = [points[n]["acting_env_steps_per_s"] for n in ns]

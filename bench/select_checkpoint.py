@@ -32,10 +32,13 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from actors.evaluate import VALIDATION_WORLDS
+from deploy.commands.eval import load_policy
+from learner.checkpoint import checkpoint_dir
+
 
 def checkpoints(paths: list[Path]) -> list[Path]:
     found: list[Path] = []
-    from learner.checkpoint import checkpoint_dir
 
     for p in paths:
         if p.is_dir() and checkpoint_dir(p).is_dir():  # a run folder
@@ -76,8 +79,6 @@ def merged(first: dict, more: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from actors.evaluate import VALIDATION_WORLDS
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("paths", nargs="+", type=Path, help="checkpoints or folders of them")
     ap.add_argument("--runs", type=int, default=6, help="validation routes per checkpoint")
@@ -138,7 +139,6 @@ def main(argv: list[str] | None = None) -> int:
                   best_finished_destinations_mean=best["finished_destinations_mean"])
     if args.export:
         # zenav eval's own loader: whatever it validated (checkpoint or policy file)
-        from deploy.commands.eval import load_policy
         policy, _ = load_policy(best["checkpoint"])
         policy.save(args.export)
         result["exported"] = args.export

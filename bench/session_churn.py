@@ -44,6 +44,21 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+import zenoh
+
+from deploy.runtime.config import RunConfig
+from deploy.runtime.session import (
+    free_tcp_endpoint,
+    open_session,
+    start_router,
+    stop_on_signals,
+    transitions_publisher,
+    wait_matching,
+)
+from protocol.keys import Keys
+from protocol.messages import TransitionBatch
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -73,8 +88,6 @@ def _trimmer(stop: threading.Event) -> None:
 
 
 def _config(endpoint: str, shm: bool):
-    from deploy.runtime.config import RunConfig
-
     cfg = RunConfig()
     cfg.zenoh.mode, cfg.zenoh.connect = "client", [endpoint]
     cfg.zenoh.shared_memory = shm  # on: zenoh's own default; zenav's default is off
@@ -83,11 +96,6 @@ def _config(endpoint: str, shm: bool):
 
 def serve(role: str, endpoint: str, trim: bool, shm: bool) -> None:
     """Child: the router, or a subscriber that drains transitions like the learner."""
-    import zenoh
-
-    from protocol.keys import Keys
-    from deploy.runtime.session import open_session, start_router, stop_on_signals
-
     stop = threading.Event()
     stop_on_signals(stop, (signal.SIGTERM,))
     if trim:
@@ -111,12 +119,6 @@ def serve(role: str, endpoint: str, trim: bool, shm: bool) -> None:
 
 def publish(endpoint: str, shm: bool, actor_id: int, batches: int) -> None:
     """One publishing session (an actor's life): open, put ``batches`` batches, close."""
-    import numpy as np
-
-    from protocol.keys import Keys
-    from protocol.messages import TransitionBatch
-    from deploy.runtime.session import open_session, transitions_publisher, wait_matching
-
     cfg = _config(endpoint, shm)
     rng = np.random.default_rng(actor_id)
     n = 64
@@ -162,8 +164,6 @@ def slope(ys: list[float]) -> float:
 
 def measure(mode: str, sessions: int, batches: int, settle_s: float,
             same_process: bool) -> dict:
-    from deploy.runtime.session import free_tcp_endpoint
-
     env, trim, shm = MODES[mode]
     endpoint = free_tcp_endpoint()
     router = start_server("router", endpoint, env, trim, shm)
