@@ -17,7 +17,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """Every message carries ``"v": PROTOCOL_VERSION``; a decoder accepts only its own."""
 
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024

@@ -71,6 +71,16 @@ NO_LIMIT = -1
 NO_POLICY = -1
 """``policy_version`` of transitions taken before any PolicyWeights arrived (random)."""
 
+OBS_LIMIT = 100.0
+"""Largest magnitude of an observation entry (``obs``, ``next_obs``): zenav's are
+normalised to [-1, 1] (``protocol/spaces.py``), a learner checks that tighter box."""
+REWARD_LIMIT = 1e4
+"""Largest magnitude of a reward (the paper's are at most 200)."""
+POSE_LIMIT = 1e4
+"""Largest magnitude of a pose entry (x, y in m, yaw in rad)."""
+RANGE_LIMIT_M = 1000.0
+"""Largest range of ``ranges_m`` (m; ``laser.range_max_m`` is at most 100)."""
+
 OUTCOMES = ("collision", "timeout", "done", "aborted")
 """How an episode ended: bumper hit; time limit; the env ended it otherwise (e.g. a
 scenario's last destination); the actor stopped mid-episode (shutdown)."""
@@ -93,6 +103,7 @@ class _ArrayField:
     code: str  # the dtype's wire string, e.g. "<f4"
     shape: Shape
     ndim: int
+    bounds: tuple[float, float] | None  # [lo, hi] of every value, or None
 
 
 @dataclass(frozen=True)
@@ -103,16 +114,22 @@ class _Layout:
     arrays: tuple[_ArrayField, ...]
 
 
+class BoundsError(ProtocolError):
+    """A finite value outside the range its field declares (``Message.BOUNDS``)."""
+
+
 class Message:
     """Base of all messages. Subclasses are dataclasses that declare ``TYPE``; their
     array fields in ``ARRAYS`` as name -> (dtype, symbolic shape), e.g. ``("<f4", ("N",
     "obs_dim"))``: a named dimension must be the same in every array and lie within
-    ``DIMS[name]``, an int dimension is fixed; and in ``OPTIONAL`` the fields that may be
-    absent or nil on the wire (None in Python)."""
+    ``DIMS[name]``, an int dimension is fixed; in ``BOUNDS`` the float arrays whose
+    values must lie in ``[lo, hi]`` (else :class:`BoundsError`); and in ``OPTIONAL`` the
+    fields that may be absent or nil on the wire (None in Python)."""
 
     TYPE: ClassVar[str]
     ARRAYS: ClassVar[dict[str, tuple[str, Shape]]] = {}
     DIMS: ClassVar[dict[str, tuple[int, int]]] = {}
+    BOUNDS: ClassVar[dict[str, tuple[float, float]]] = {}
     OPTIONAL: ClassVar[frozenset[str]] = frozenset()
     _layout_cache: ClassVar[_Layout]
 
@@ -124,7 +141,8 @@ class Message:
             cls._layout_cache = _Layout(
                 names, frozenset(n for n in names if n not in cls.OPTIONAL) | {"v", "type"},
                 tuple(n for n in names if n not in cls.ARRAYS),
-                tuple(_ArrayField(n, f"{cls.TYPE}.{n}", np.dtype(d), d, shape, len(shape))
+                tuple(_ArrayField(n, f"{cls.TYPE}.{n}", np.dtype(d), d, shape, len(shape),
+                                  cls.BOUNDS.get(n))
                       for n, (d, shape) in cls.ARRAYS.items()))
         return cls._layout_cache
 
@@ -132,9 +150,10 @@ class Message:
         """Coerce and check every array field; returns the named dimensions' sizes.
 
         Arrays that already have the exact dtype and ndim (all decoded ones) are not
-        copied; float arrays must be finite (one numpy pass over all of them: most of a
-        transitions batch), bool arrays hold only bytes 0 / 1. This runs on every
-        received message: keep it to plain comparisons and few numpy calls."""
+        copied; float arrays must be finite (one numpy pass over all of them) and those
+        with ``BOUNDS`` within them (a min and a max: NaN fails them too), bool arrays
+        hold only bytes 0 / 1. This runs on every received message: keep it to plain
+        comparisons and few numpy calls."""
         dims: dict[str, int] = {}
         floats: list[tuple[_ArrayField, np.ndarray]] = []
         for f in self._layout().arrays:
@@ -157,7 +176,13 @@ class Message:
                         raise ProtocolError(f"{f.where}: {sym} = {size} is outside "
                                             f"[{lo}, {hi}]")
                     dims[sym] = size
-            if f.dtype.kind == "f":
+            if f.bounds is not None:
+                lo, hi = f.bounds
+                if a.size and not (lo <= a.min() and a.max() <= hi):  # False for NaN
+                    check_values(f.where, a)  # NaN / Inf: malformed, not out of bounds
+                    raise BoundsError(f"{f.where}: values must lie in [{lo:g}, {hi:g}], "
+                                      f"got [{a.min():.4g}, {a.max():.4g}]")
+            elif f.dtype.kind == "f":
                 floats.append((f, a))
             else:
                 check_values(f.where, a)
@@ -229,9 +254,13 @@ class TransitionBatch(Message):
     units of [-1, 1], reward (N,) float32, terminated / truncated (N,) bool,
     policy_version (N,) int64 (an int is broadcast; NO_POLICY = -1 before any weights
     arrived), optional pose (N, 3) float32 (x m, y m, yaw rad) and ranges_m (N, n_ranges)
-    float32 metres (>= 0). 1 <= N <= MAX_ROWS; obs_dim, act_dim, n_ranges <= MAX_DIM.
-    ``seq`` counts this actor's batches from 0 (+1 per batch); ``first_step`` is the
-    actor's env-step counter of row 0; ``sent_time_ns`` is Unix time in ns.
+    float32 metres. 1 <= N <= MAX_ROWS; obs_dim, act_dim, n_ranges <= MAX_DIM. Bounds
+    (:class:`BoundsError`): |obs|, |next_obs| <= OBS_LIMIT, |reward| <= REWARD_LIMIT,
+    |pose| <= POSE_LIMIT, 0 <= ranges_m <= RANGE_LIMIT_M.
+    ``stream`` names the actor process's stream (zenav: its start, Unix us): a new value
+    is a restarted actor, whose ``seq`` (its batches, +1 per batch) and ``first_step``
+    (its env-step counter of row 0) count from 0 again; ``sent_time_ns`` is Unix time in
+    ns.
     """
 
     TYPE: ClassVar[str] = "transitions"
@@ -245,6 +274,10 @@ class TransitionBatch(Message):
         "N": (1, MAX_ROWS), "obs_dim": (1, MAX_DIM), "act_dim": (1, MAX_DIM),
         "n_ranges": (1, MAX_DIM)}
     OPTIONAL: ClassVar[frozenset[str]] = frozenset({"pose", "ranges_m"})
+    BOUNDS: ClassVar[dict[str, tuple[float, float]]] = {
+        "obs": (-OBS_LIMIT, OBS_LIMIT), "next_obs": (-OBS_LIMIT, OBS_LIMIT),
+        "reward": (-REWARD_LIMIT, REWARD_LIMIT), "pose": (-POSE_LIMIT, POSE_LIMIT),
+        "ranges_m": (0.0, RANGE_LIMIT_M)}
 
     actor_id: int
     seq: int
@@ -259,9 +292,10 @@ class TransitionBatch(Message):
     sent_time_ns: int = field(default_factory=time.time_ns)
     pose: np.ndarray | None = None
     ranges_m: np.ndarray | None = None
+    stream: int = 0
 
     def __post_init__(self) -> None:
-        _ints(self, ("actor_id", "seq", "first_step", "sent_time_ns"))
+        _ints(self, ("actor_id", "seq", "first_step", "sent_time_ns", "stream"))
         if isinstance(self.policy_version, (int, np.integer)):
             version = check_int(f"{self.TYPE}.policy_version", self.policy_version,
                                 lo=NO_POLICY)
@@ -269,7 +303,6 @@ class TransitionBatch(Message):
             self.policy_version = np.full(rows, version, dtype="<i8")
         self._check_arrays()
         _min_at_least(self, "policy_version", NO_POLICY)
-        _min_at_least(self, "ranges_m", 0.0)
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
@@ -391,23 +424,28 @@ class Receipts(Message):
     """The learner's delivery receipts and rate-limiter credit, put every ~0.1 s for
     every actor (all counts in transitions, i.e. env steps of one actor).
 
-    One row per actor the learner accounts for or grants credit to, sorted by
-    ``actor_id`` (n,) int64, each id once: ``next_step`` (n,) int64 the actor's step the
-    learner expects next (it has received the current stream up to there), ``credit``
-    (n,) int64 the transitions the actor may send beyond ``next_step``. An actor without
-    a row has neither (0, 0: :meth:`of`). ``headroom``: transitions the learner can still
-    take before it owes more than ``learner.max_behind`` updates, or NO_LIMIT (-1): no
-    rate limit, then every credit and ``credit_cap`` are 0. ``credit_cap`` (>= 1 under a
-    limit): the most credit one actor is granted (its 1/N share of the budget).
-    ``incarnation`` tells learner processes apart (Unix us at the process's start: a
-    new value is a restarted learner); ``updates`` its gradient updates so far,
-    ``owed_updates`` those it owes its update-to-data ratio, ``actors_alive`` the live
-    actors it counts; ``time_ns`` Unix ns."""
+    One row per actor the learner accounts for or sees alive, sorted by ``actor_id``
+    (n,) int64, each id once; per row (n,) int64: ``stream`` the actor stream the row
+    counts (``TransitionBatch.stream``; 0 before any batch), ``next_step`` that stream's
+    step the learner expects next (it has received the stream up to there), ``credit``
+    the transitions the actor may send beyond ``next_step``, ``durable_step`` (<=
+    ``next_step``) the step up to which the learner's newest checkpoint holds the
+    stream (a restarted learner resumes from there: the actor keeps what lies beyond, to
+    send again). An actor without a row is not seen by the learner yet (:meth:`of` (0,
+    0), :meth:`row` None). ``headroom``: transitions the learner can still take before
+    it owes more than ``learner.max_behind`` updates, or NO_LIMIT (-1): no rate limit,
+    then every credit and ``credit_cap`` are 0. ``credit_cap`` (>= 1 under a limit): the
+    most credit one actor is granted (its 1/N share of the budget); a receiver takes at
+    most that much. ``incarnation`` tells learner processes apart (Unix us at the
+    process's start: a new value is a restarted learner); ``updates`` its gradient
+    updates so far, ``owed_updates`` those it owes its update-to-data ratio,
+    ``actors_alive`` the live actors it counts; ``time_ns`` Unix ns."""
 
     TYPE: ClassVar[str] = "receipts"
     ARRAYS: ClassVar[dict[str, tuple[str, Shape]]] = {
         "actor_id": ("<i8", ("n",)), "next_step": ("<i8", ("n",)),
-        "credit": ("<i8", ("n",))}
+        "credit": ("<i8", ("n",)), "durable_step": ("<i8", ("n",)),
+        "stream": ("<i8", ("n",))}
     DIMS: ClassVar[dict[str, tuple[int, int]]] = {"n": (0, MAX_ACTORS)}
 
     incarnation: int
@@ -419,6 +457,8 @@ class Receipts(Message):
     actor_id: np.ndarray
     next_step: np.ndarray
     credit: np.ndarray
+    durable_step: np.ndarray
+    stream: np.ndarray
     time_ns: int = field(default_factory=time.time_ns)
 
     def __post_init__(self) -> None:
@@ -427,8 +467,10 @@ class Receipts(Message):
                      "time_ns"))
         self.headroom = check_int(f"{w}.headroom", self.headroom, lo=NO_LIMIT)
         self._check_arrays()
-        for name in ("actor_id", "next_step", "credit"):
+        for name in ("actor_id", "next_step", "credit", "durable_step", "stream"):
             _min_at_least(self, name, 0)
+        if (self.durable_step > self.next_step).any():
+            raise ProtocolError(f"{w}.durable_step: must be <= next_step")
         if self.actor_id.size > 1 and not (self.actor_id[1:] > self.actor_id[:-1]).all():
             raise ProtocolError(f"{w}.actor_id: must be strictly increasing (one row per "
                                 f"actor)")
@@ -439,10 +481,17 @@ class Receipts(Message):
 
     def of(self, actor_id: int) -> tuple[int, int]:
         """``(next_step, credit)`` of actor ``actor_id``; (0, 0) when it has no row."""
+        row = self.row(actor_id)
+        return (0, 0) if row is None else row[:2]
+
+    def row(self, actor_id: int) -> tuple[int, int, int, int] | None:
+        """``(next_step, credit, durable_step, stream)`` of actor ``actor_id``; None when
+        it has no row."""
         i = int(np.searchsorted(self.actor_id, actor_id))
         if i < self.actor_id.size and self.actor_id[i] == actor_id:
-            return int(self.next_step[i]), int(self.credit[i])
-        return 0, 0
+            return (int(self.next_step[i]), int(self.credit[i]), int(self.durable_step[i]),
+                    int(self.stream[i]))
+        return None
 
 
 @dataclass(eq=False)
@@ -621,7 +670,12 @@ __all__ = [
     "NO_LIMIT",
     "NO_POLICY",
     "OUTCOMES",
+    "OBS_LIMIT",
+    "POSE_LIMIT",
     "PROTOCOL_VERSION",
+    "RANGE_LIMIT_M",
+    "REWARD_LIMIT",
+    "BoundsError",
     "DepthReply",
     "DepthRequest",
     "EpisodeStats",

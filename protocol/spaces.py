@@ -18,3 +18,10 @@ GOAL_DIM = 2
 def obs_dim(n_beams: int) -> int:
     """Observation length: ``n_beams`` ranges ``+ GOAL_DIM + ACT_DIM``."""
     return n_beams + GOAL_DIM + ACT_DIM
+
+
+def obs_bounds(n_beams: int) -> tuple[list[float], list[float]]:
+    """``(low, high)`` of each observation entry as the env normalises them: ranges /
+    ``range_max_m`` and goal distance / 10 m in [0, 1], goal angle / pi and the previous
+    action in [-1, 1]."""
+    return [0.0] * (n_beams + 1) + [-1.0] * 3, [1.0] * obs_dim(n_beams)

@@ -23,6 +23,10 @@ from protocol.messages import (
     MESSAGE_TYPES,
     NO_LIMIT,
     NO_POLICY,
+    OBS_LIMIT,
+    POSE_LIMIT,
+    REWARD_LIMIT,
+    BoundsError,
     DepthReply,
     DepthRequest,
     EpisodeStats,
@@ -63,12 +67,15 @@ def transition_batches(draw) -> TransitionBatch:
         first_step=draw(st.integers(0, 2**40)),
         policy_version=(draw(hnp.arrays(np.int64, n, elements=st.integers(NO_POLICY, 10**9)))
                         if per_row else draw(st.integers(NO_POLICY, 10**9))),
-        obs=draw(f32((n, obs_dim))), action=draw(f32((n, act_dim), -1, 1)),
-        reward=draw(f32(n)), next_obs=draw(f32((n, obs_dim))),
+        obs=draw(f32((n, obs_dim), -OBS_LIMIT, OBS_LIMIT)),
+        action=draw(f32((n, act_dim), -1, 1)),
+        reward=draw(f32(n, -REWARD_LIMIT, REWARD_LIMIT)),
+        next_obs=draw(f32((n, obs_dim), -OBS_LIMIT, OBS_LIMIT)),
         terminated=draw(hnp.arrays(bool, n)), truncated=draw(hnp.arrays(bool, n)),
         sent_time_ns=draw(st.integers(0, 2**63 - 1)),
-        pose=draw(st.none() | f32((n, 3))),
-        ranges_m=draw(st.none() | f32((n, draw(st.integers(1, 16))), 0, 100)))
+        pose=draw(st.none() | f32((n, 3), -POSE_LIMIT, POSE_LIMIT)),
+        ranges_m=draw(st.none() | f32((n, draw(st.integers(1, 16))), 0, 100)),
+        stream=draw(st.integers(0, 2**62)))
 
 
 json_like = st.recursive(
@@ -104,14 +111,16 @@ def receipts(draw) -> Receipts:
     ids = sorted(draw(st.sets(st.integers(0, 2**40), max_size=6)))
     limited = draw(st.booleans())
     credit = [draw(st.integers(0, 10**6)) if limited else 0 for _ in ids]
+    next_step = [draw(st.integers(0, 2**62)) for _ in ids]
     return Receipts(
         incarnation=draw(st.integers(0, 2**62)), updates=draw(st.integers(0, 10**9)),
         owed_updates=draw(st.integers(0, 10**6)),
         headroom=draw(st.integers(0, 10**6)) if limited else NO_LIMIT,
         credit_cap=draw(st.integers(1, 10**6)) if limited else 0,
         actors_alive=draw(st.integers(0, 100)), actor_id=np.array(ids, np.int64),
-        next_step=np.array([draw(st.integers(0, 2**62)) for _ in ids], np.int64),
-        credit=np.array(credit, np.int64))
+        next_step=np.array(next_step, np.int64), credit=np.array(credit, np.int64),
+        durable_step=np.array([draw(st.integers(0, s)) for s in next_step], np.int64),
+        stream=np.array([draw(st.integers(0, 2**62)) for _ in ids], np.int64))
 
 
 metrics = st.builds(
@@ -219,7 +228,8 @@ def test_typed_decoders_return_their_type_and_refuse_others():
               decode_weights),
              (EpisodeStats(0, 1, 2.5, 10, 1, "timeout", 3, 99, 1.5), decode_episode),
              (Receipts(7, 100, 3, 250, 125, 2, np.array([0, 4]), np.array([64, 0]),
-                       np.array([125, 125])), decode_receipts),
+                       np.array([125, 125]), np.array([64, 0]), np.array([5, 0])),
+              decode_receipts),
              (Metrics("learner", {"updates_per_s": 12.5}), decode_metrics),
              (DepthRequest(0, 1, np.zeros((4, 5, 3), np.uint8)), decode_depth_request),
              (DepthReply(0, 1, np.ones(10, np.float32), 3.5), decode_depth_reply)]
@@ -319,7 +329,7 @@ def test_flipped_and_truncated_payloads_are_rejected_cleanly(msg, data):
 def test_version_and_type_are_checked_first():
     w = wire(batch())
     rejected(repack({**w, "v": 1}), r"transitions\.v: protocol version 1, this decoder "
-                                     r"speaks 2")
+                                     r"speaks 3")
     rejected(repack({**w, "v": "1"}), r"transitions\.v")
     rejected(repack({k: v for k, v in w.items() if k != "v"}), r"transitions\.v")
     rejected(repack({**w, "type": "transition"}), r"payload\.type: 'transition' is not one of")
@@ -424,11 +434,14 @@ def test_scalar_fields_are_typed_and_ranged():
 
 def test_receipts_rows_and_their_rules():
     r = Receipts(7, 100, 3, 250, 50, 2, np.array([4, 9]), np.array([100, 0]),
-                 np.array([7, 50]))
+                 np.array([7, 50]), np.array([64, 0]), np.array([12, 0]))
     assert r.of(4) == (100, 7) and r.of(9) == (0, 50) and r.of(5) == (0, 0)
-    assert decode_receipts(r.encode()).of(4) == (100, 7)
+    assert r.row(4) == (100, 7, 64, 12) and r.row(5) is None
+    assert decode_receipts(r.encode()).row(4) == (100, 7, 64, 12)
     w = wire(r)
     for field, value, match in [
+            ("durable_step", np.array([101, 0]), r"receipts\.durable_step: must be <= next"),
+            ("stream", np.array([-1, 0]), r"receipts\.stream: must be >= 0"),
             ("actor_id", np.array([9, 4]), r"receipts\.actor_id: must be strictly increasing"),
             ("actor_id", np.array([4, 4]), r"receipts\.actor_id: must be strictly increasing"),
             ("credit", np.array([1, -1]), r"receipts\.credit: must be >= 0"),
@@ -584,6 +597,9 @@ def assert_valid_batch(b: TransitionBatch) -> None:
         if a.dtype.kind == "b":
             assert set(a.view(np.uint8).tolist()) <= {0, 1}, name
     assert b.policy_version.min() >= NO_POLICY
+    for name, (lo, hi) in TransitionBatch.BOUNDS.items():
+        a = getattr(b, name)
+        assert a is None or (lo <= a).all() and (a <= hi).all(), name
     if b.ranges_m is not None:
         assert b.ranges_m.shape[0] == n and 1 <= b.ranges_m.shape[1] <= MAX_DIM
         assert (b.ranges_m >= 0).all()
@@ -614,9 +630,15 @@ def test_every_bad_column_is_rejected_naming_the_field():
         w = wire(good)
         w[field]["data"] = b"\x00\x01\x02\x00"
         rejected(repack(w), rf"transitions\.{field}: bool bytes")
-    w = wire(good)
-    w["ranges_m"]["data"] = (-np.ones(20, np.float32)).tobytes()
-    rejected(repack(w), r"transitions\.ranges_m: must be >= 0")
+    for field, value in [("ranges_m", -1.0), ("ranges_m", 1001.0), ("obs", 3e38),
+                         ("next_obs", -101.0), ("reward", 3e38), ("reward", -1.5e4),
+                         ("pose", 1e5)]:
+        w = wire(good)
+        x = np.frombuffer(w[field]["data"], np.float32).copy()
+        x[len(x) // 2] = value
+        w[field]["data"] = x.tobytes()
+        err = rejected(repack(w), rf"transitions\.{field}: values must lie in \[")
+        assert isinstance(err, BoundsError), field
     for shape, match in [([True, 3], "non-negative ints"), ([4.0, 3], "non-negative ints"),
                          ([4, 3, 1], "expected 2 dimension"),
                          ([0, 3], "data bytes do not match"), ([2, 6], r"\(N=4, obs_dim=3\)")]:
