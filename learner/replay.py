@@ -154,6 +154,12 @@ class ReplayBuffer:
                               f"{float(np.abs(action).max()):.4g}")
         return n
 
+    def check_decoded(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray) -> int:
+        """Raise ReplayError when a decoded batch does not fit this buffer (widths) or has
+        an action outside [-1, 1]; returns its rows. ``add_batch(checked=True)`` checks
+        the same (call this to judge a batch before anything else is done with it)."""
+        return self._validate_decoded(obs, action, reward)
+
     def _validate_decoded(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray) -> int:
         n = reward.shape[0]
         if obs.shape[1] != self.obs_dim or action.shape[1] != self.act_dim:

@@ -159,6 +159,14 @@ class ActorsSection:
                             "never pause", min=0)
     restart: bool = _f(True, "zenav up restarts an actor that died")
     threads: int = _f(1, "torch / BLAS threads per actor", min=1)
+    resend_buffer: int = _f(25_000, "transitions an actor keeps until the learner's "
+                            "checkpoint holds them, to send again to a restarted learner "
+                            "(about 200 bytes each); the actor pauses while it is full",
+                            min=1024)
+    finish_wait_s: float = _f(60.0, "at stop, wait this long for a learner (one that is "
+                              "down may come back) to receive and checkpoint what this "
+                              "actor sent; what it did not is reported as unconfirmed",
+                              min=0.0)
 
 
 @dataclass
@@ -178,6 +186,12 @@ class LearnerSection:
     save_replay: bool = _f(True, "store the replay buffer in checkpoints")
     keep_checkpoints: int = _f(3, "periodic checkpoints kept in RUN_DIR/checkpoints", min=1)
     warm_start: str = _f("", "MCAP file whose transitions fill the buffer first")
+    seq_window: int = _f(1024, "an actor's batch more than this many sequence numbers "
+                         "ahead of the one expected is rejected (seq_out_of_window) and "
+                         "moves nothing", min=1)
+    reward_limit: float = _f(1000.0, "transitions with |reward| above this are rejected "
+                             "(out_of_bounds); at least the largest |reward| of [reward]",
+                             min=0.0)
 
 
 @dataclass
