@@ -7,10 +7,12 @@ Loop, top to bottom (:meth:`Actor.run`):
    ``weights`` or answered by ``weights/latest``), then with the newest version held;
 2. step the env, append the transition to a columnar batch (stamped with the policy
    version that chose the action);
-3. publish the batch on ``transitions/<id>`` when it is full or ``actors.max_delay_s``
-   old (reliable, blocking congestion control: a slow learner slows the actor, nothing
-   is dropped), with a per-actor sequence number;
-4. the rate limiter (:meth:`Actor._throttle`): wait while this actor is out of credit;
+3. close the batch when it is full or ``actors.max_delay_s`` old, keep it in the
+   outbox (:class:`actors.outbox.Outbox`) and publish it on ``transitions/<id>``
+   (reliable, blocking congestion control: a slow learner slows the actor, nothing is
+   dropped), with this process's ``stream`` and a per-stream sequence number;
+4. the rate limiter (:meth:`Actor._throttle`): wait while this actor is out of credit,
+   has too much in flight, or its outbox is full;
 5. at an episode end publish its stats on ``episodes/<id>`` and reset.
 
 Rate limiting is credit based, from the learner's receipts (``receipts``, every ~0.1 s):
@@ -23,15 +25,20 @@ holds an actor back a little longer). The arithmetic is :class:`actors.throttle.
 (pure); here it is fed and asked under the one lock that guards everything the Zenoh
 callbacks share with the main loop.
 
-The actor never resends: a batch published while no learner listens is gone, and the
-learner sees the gap in the sequence numbers. It logs when it loses and regains the
-learner (liveliness), and keeps acting meanwhile with the weights it has.
+Nothing is lost to a learner that goes away and comes back. Every batch stays in the
+outbox until the learner's receipts report it *durable* (in the learner's newest
+checkpoint). While no learner is alive the actor publishes nothing and acts on into
+the outbox (it pauses once that is full, ``actors.resend_buffer``). When a learner is
+back (liveliness) the actor waits for its first receipts with a row of ours, rewinds
+the outbox to that row's ``next_step`` and sends from there, within credit: a learner
+restarted from its checkpoint (a new *incarnation*), or one that missed batches while
+the router was down, gets one continuous stream. A new incarnation's weight versions
+start again from the checkpoint's update count, lower than what the actor holds, so
+the actor takes its next weights whatever their version.
 
-A learner that restarts (from its newest checkpoint) is a new *incarnation* (the
-``incarnation`` of its receipts changes): its weight versions start again from the
-checkpoint's update count, lower than what the actor holds, so the actor takes the new
-incarnation's next weights whatever their version; and its delivery receipts restart
-from the checkpoint's counts (handled by the Throttle).
+At stop the actor waits up to ``actors.finish_wait_s`` for a learner to receive and
+checkpoint everything (one that is down may come back meanwhile); what it did not is
+reported as ``transitions_unconfirmed`` in the final metrics.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from actors.outbox import Outbox
 from actors.throttle import Throttle
 from deploy.runtime.config import RunConfig
 from deploy.runtime.policy_spec import spec_mismatch
@@ -76,7 +84,6 @@ from deploy.runtime.session import (
 log = logging.getLogger("zenav.actor")
 
 METRICS_PERIOD_S = 1.0
-DELIVERY_TIMEOUT_S = 30.0  # at stop, wait this long for the learner to confirm receipt
 RECEIPTS_SILENT_S = 10.0  # held this long without a receipt: say so (the learner sends
 # one every 0.1 s)
 
@@ -86,8 +93,13 @@ class ActorStats:
     """Counters an actor publishes on ``metrics/actor-<id>``."""
 
     env_steps: int = 0
-    transitions_sent: int = 0
+    transitions_sent: int = 0  # put in batches for the learner (each counted once)
     batches_sent: int = 0
+    transitions_resent: int = 0  # sent again (to a learner that came back)
+    batches_resent: int = 0
+    transitions_unconfirmed: int = 0  # at stop: not confirmed durable by a learner
+    outbox_transitions: int = 0  # kept to send again, not durable yet
+    outbox_bytes: int = 0
     episodes: int = 0
     goals_reached: int = 0
     collisions: int = 0
@@ -137,10 +149,10 @@ class _Batch:
         self.pose[i], self.ranges[i] = pose, ranges
         self.n = i + 1
 
-    def take(self, actor_id: int, seq: int, first_step: int) -> TransitionBatch:
+    def take(self, actor_id: int, seq: int, first_step: int, stream: int) -> TransitionBatch:
         n, self.n = self.n, 0
         return TransitionBatch(
-            actor_id=actor_id, seq=seq, first_step=first_step,
+            actor_id=actor_id, seq=seq, first_step=first_step, stream=stream,
             policy_version=self.version[:n].copy(), obs=self.obs[:n].copy(),
             action=self.action[:n].copy(), reward=self.reward[:n].copy(),
             next_obs=self.next_obs[:n].copy(), terminated=self.terminated[:n].copy(),
@@ -180,8 +192,12 @@ class Actor:
         self._incoming: ExportedPolicy | None = None
         self._batch = _Batch(cfg.actors.batch_size, self.obs_dim, self.act_dim,
                              cfg.env.n_beams)
+        self.stream = time.time_ns() // 1000  # this process's stream of transitions
         self._seq = 0
-        self._first_step = 0
+        self._first_step = 0  # the next batch's first step: the steps made so far
+        self.outbox = Outbox(cfg.actors.resend_buffer)
+        self._synced = False  # the outbox is rewound to the live learner's next_step
+        self._rewinds = 0  # rewinds so far (a send that overlaps one is not advanced)
 
         self._pub = transitions_publisher(session, self.keys, actor_id)
         self._episodes = episodes_publisher(session, self.keys, actor_id)
@@ -194,7 +210,7 @@ class Actor:
         self._token = declare_alive(session, self.keys, "actor", actor_id)
         self._weights_sub = session.declare_subscriber(self.keys.weights, self._on_weights)
         self.throttle = Throttle(actor_id, cfg.actors.batch_size, cfg.actors.max_in_flight,
-                                 bool(cfg.learner.max_behind), time.monotonic())
+                                 bool(cfg.learner.max_behind), time.monotonic(), self.stream)
         self._receipt = threading.Event()  # set by each receipt: wakes the throttle
         self._any_version = False  # take the next weights whatever their version
         self._refetch = False  # ask weights/latest from the main loop
@@ -268,52 +284,94 @@ class Actor:
             self.stats.learner_incarnations = self.throttle.incarnations
             if restarted:  # its weight versions start again lower: take its next ones
                 self._any_version = self._refetch = True
+                self._synced = False  # and it resumes our stream from its checkpoint
+            self.outbox.prune(self.throttle.durable)
+            rewind = (not self._synced and self.throttle.seen
+                      and self.stats.learner_alive)
+            if rewind:  # send (again) from where this learner's stream of us ends
+                self.outbox.rewind(self.throttle.acked)
+                self._synced = True
+                self._rewinds += 1
         if restarted:
             log.info("actor %d: a new learner incarnation; will take its weights", self.id)
+        if rewind and self._rewinds > 1:
+            log.info("actor %d: sending again from step %d (learner's next step)", self.id,
+                     self.throttle.acked)
         self._receipt.set()
-
-    def _delivered(self) -> tuple[int, int]:
-        """(steps the learner confirmed, steps sent)."""
-        with self._lock:
-            return self.throttle.confirmed, self._first_step
 
     def _learner_alive(self) -> bool:
         with self._lock:
             return self.stats.learner_alive
 
-    def wait_delivered(self, timeout_s: float) -> bool:
-        """Wait until the learner reports having received everything this actor sent.
+    def _pump(self) -> None:
+        """Publish what waits in the outbox, in order, while the learner's credit covers
+        it (main thread only: a blocking put must not run on a Zenoh thread)."""
+        while True:
+            with self._lock:
+                entry = self.outbox.next_unsent() if self._synced else None
+                if entry is None or not self.throttle.may_send(entry.end):
+                    return
+                rewinds = self._rewinds
+            self._pub.put(entry.payload)
+            with self._lock:
+                if self._rewinds == rewinds:  # else a rewind placed the cursor meanwhile
+                    if self.outbox.sent(entry):
+                        self.stats.batches_resent += 1
+                        self.stats.transitions_resent += entry.rows
 
-        Publishing only queues a batch: closing the session right after the last put
-        would discard what the transport still holds (the learner may be applying
-        backpressure). Returns False on time-out or when no learner is alive."""
+    def _finished(self) -> bool:
+        """Whether a live learner holds everything made in a checkpoint."""
+        with self._lock:
+            return (self.stats.learner_alive and self._synced
+                    and self.throttle.durable >= self._first_step)
+
+    def wait_delivered(self, timeout_s: float) -> bool:
+        """Send what is left and wait until a learner reports everything this actor made
+        durable (checkpointed): up to ``timeout_s``, for a learner that is down to come
+        back too. Closing the session right after the last put would discard what the
+        transport still holds. Returns False on time-out (then the final metrics count
+        ``transitions_unconfirmed``)."""
         deadline = time.monotonic() + timeout_s
-        while (counts := self._delivered())[0] < counts[1]:
-            if not self._learner_alive() or time.monotonic() > deadline:
-                log.warning("actor %d: learner confirmed %d of %d transitions before stop",
-                            self.id, *counts)
+        while self._first_step and not self._finished():
+            self._pump()
+            if time.monotonic() > deadline:
+                with self._lock:
+                    confirmed, durable = self.throttle.confirmed, self.throttle.durable
+                    alive = self.stats.learner_alive
+                    self.stats.transitions_unconfirmed = self._first_step - durable
+                log.warning("actor %d: at stop the learner (%s) had received %d and "
+                            "checkpointed %d of %d transitions", self.id,
+                            "alive" if alive else "gone", confirmed, durable,
+                            self._first_step)
                 return False
-            time.sleep(0.05)
+            self._receipt.clear()
+            self._receipt.wait(0.05)
         return True
 
     def _held(self, stop: threading.Event) -> bool:
-        """Whether the rate limiter holds this actor now (never for a learner that is
-        gone, nor once ``stop`` is set)."""
+        """Whether this actor must wait now: its outbox is full, or the rate limiter
+        holds it (never for a learner that is gone: then it acts on into the outbox);
+        never once ``stop`` is set."""
         with self._lock:
-            return (self.stats.learner_alive and not stop.is_set()
+            if stop.is_set():
+                return False
+            if self.outbox.full(self._batch.n):
+                return True
+            return (self.stats.learner_alive
                     and self.throttle.held(self._first_step, self._batch.n))
 
     def _throttle(self, stop: threading.Event) -> None:
-        """The rate limiter: wait while :meth:`_held`, woken by each receipt; never wait
-        for a learner that is gone (then the actor acts on). A partial batch still goes
-        out once ``actors.max_delay_s`` old, so the learner always gets what was done.
-        The learner itself always drains, so delivery receipts stay prompt."""
-        if not self.throttle.active or not self._held(stop):
+        """The rate limiter: wait while :meth:`_held`, woken by each receipt, sending
+        what the credit covers meanwhile. A partial batch still closes once
+        ``actors.max_delay_s`` old, so the learner always gets what was done. The
+        learner itself always drains, so delivery receipts stay prompt."""
+        if not self._held(stop):
             return  # the common case, every step: no waiting, no set-up
         t0 = last_log = time.monotonic()
         waited = False
         while True:
             self._receipt.clear()
+            self._pump()
             if not self._held(stop):
                 break
             waited = True
@@ -336,10 +394,12 @@ class Actor:
         with self._lock:
             came_up = not self.stats.learner_alive
             if came_up:
-                self.throttle.learner_joined(self._first_step)
+                self.throttle.learner_joined()
+                self._synced = False  # sync with its first receipts
             self.stats.learner_alive = True
         if came_up:
             log.info("actor %d: learner %s is up", self.id, ident)
+        self._receipt.set()
 
     def _learner_left(self, role, ident) -> None:  # Zenoh thread
         alive = bool(self._watcher.members())
@@ -347,10 +407,12 @@ class Actor:
             self.stats.learner_alive = alive
             if not alive:
                 self.stats.learner_losses += 1
+                self._synced = False  # send nothing until one is back and says from where
             version = self.stats.policy_version
         if not alive:
-            log.warning("actor %d: lost the learner; acting on with policy version %d",
-                        self.id, version)
+            log.warning("actor %d: lost the learner; acting on with policy version %d, "
+                        "keeping what it makes to send when a learner is back", self.id,
+                        version)
         self._receipt.set()  # a throttle waiting for it stops waiting
 
     def _swap_policy(self) -> None:
@@ -377,21 +439,25 @@ class Actor:
         return self.policy.act(obs, deterministic=False, rng=self.rng), self.policy.version
 
     def _flush(self) -> None:
+        """Close the open batch into the outbox, then send what the credit covers."""
         if self._batch.n == 0:
             return
         n = self._batch.n
-        msg = self._batch.take(self.id, self._seq, self._first_step)
-        self._pub.put(msg.encode())
-        self._seq += 1
+        payload = self._batch.take(self.id, self._seq, self._first_step, self.stream).encode()
         with self._lock:
+            self.outbox.add(self._seq, self._first_step, n, payload)
             self._first_step += n
-        self.stats.batches_sent += 1
-        self.stats.transitions_sent += n
+            self.stats.batches_sent += 1
+            self.stats.transitions_sent += n
+        self._seq += 1
+        self._pump()
 
     def publish_metrics(self, final: bool = False) -> None:
         """``metrics/actor-<id>``: the counters, plus the depth client's (``depth_retries``
         grows while the depth service does not answer)."""
         with self._lock:
+            self.stats.outbox_transitions = self.outbox.rows
+            self.stats.outbox_bytes = self.outbox.nbytes
             values = self.stats.values()
         values["final"] = final
         if self.depth is not None:
@@ -433,13 +499,13 @@ class Actor:
         try:
             if self.wait_for_learner(stop):
                 self._act(stop, max_steps)
+            self._flush()
+            self.wait_delivered(self.cfg.actors.finish_wait_s)  # (metrics go on meanwhile)
         except self._stopped_errors as exc:  # stopped while waiting for the depth service
             log.info("%s", exc)
         finally:
             done.set()
             reporter.join()
-        self._flush()
-        self.wait_delivered(DELIVERY_TIMEOUT_S)
         self.publish_metrics(final=True)
         return self.stats
 

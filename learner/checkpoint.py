@@ -13,11 +13,15 @@ A checkpoint is one ``torch.save`` file holding only tensors and plain Python va
 
 Files are written atomically: a temporary file in the same folder, fsync, then
 ``os.replace``; a crash leaves the previous checkpoint intact, never a torn one.
-Periodic checkpoints are named ``RUN_DIR/checkpoints/ckpt-<updates>.pt``.
+Periodic checkpoints are named ``RUN_DIR/checkpoints/ckpt-<updates>.pt``. Beside them,
+``rejections.json`` holds the learner's rejection counts, written far more often
+(:func:`save_rejections`), so that those counted after the newest checkpoint outlive a
+crash too.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import re
@@ -56,6 +60,33 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
         return None
     found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := _NAME.fullmatch(p.name))]
     return max(found)[1] if found else None
+
+
+REJECTIONS = "rejections.json"
+
+
+def save_rejections(run_dir: str | Path, counts: dict[str, int]) -> Path:
+    """Write ``counts`` (name -> int) to ``RUN_DIR/checkpoints/rejections.json``
+    atomically (a temporary file, then ``os.replace``; no fsync: it has to outlive the
+    process, not the machine); returns the path."""
+    path = checkpoint_dir(run_dir) / REJECTIONS
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{REJECTIONS}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps({k: int(v) for k, v in counts.items()}))
+    os.replace(tmp, path)
+    return path
+
+
+def load_rejections(run_dir: str | Path) -> dict[str, int]:
+    """What :func:`save_rejections` wrote (empty when there is nothing readable)."""
+    try:
+        data = json.loads((checkpoint_dir(run_dir) / REJECTIONS).read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict):
+        return {}
+    return {k: v for k, v in data.items()
+            if isinstance(k, str) and type(v) is int and v >= 0}
 
 
 def prune_checkpoints(run_dir: str | Path, keep: int) -> list[Path]:

@@ -4,7 +4,7 @@ Loop, top to bottom (:meth:`Learner.run`):
 
 1. drain ``transitions/*`` (a bounded FIFO; while it is not drained the transport's
    blocking congestion control holds the actors back): decode + validate, account per
-   actor (sequence gaps = lost batches), insert into the replay buffer;
+   actor (:mod:`learner.ingest`), insert into the replay buffer;
 2. do the updates owed by the update-to-data ratio:
    ``updates <= utd_ratio * (transitions_added - warmup_steps)``;
 3. every ``broadcast_every`` updates publish the policy on ``weights`` (versioned by the
@@ -13,7 +13,8 @@ Loop, top to bottom (:meth:`Learner.run`):
    ``receipts`` (:class:`protocol.messages.Receipts`): per actor the next step expected
    (delivery receipts) and its credit, the owed updates, the *headroom* and the number
    of live actors; every METRICS_PERIOD_S the full ``metrics/learner``; every
-   ``checkpoint_every_s`` checkpoint.
+   ``checkpoint_every_s`` checkpoint, and sooner (:meth:`Learner.durability_due`) when
+   an actor waits for its transitions to be checkpointed.
 
 The rate limiter is credit based (:mod:`learner.credit`): the headroom is how many more
 transitions the learner can take before it owes more than ``learner.max_behind``
@@ -23,16 +24,19 @@ it, so all that the actors have sent, in flight or not, keeps the owed count wit
 nothing waits in the transport.
 
 A message that fails validation is counted (per actor and per reason), logged once in a
-while, and never reaches the replay buffer.
+while, and never reaches the replay buffer. The rejection counts are also written to
+``checkpoints/rejections.json`` (before each metrics message that reports them), so
+they outlive a crash between two checkpoints.
 
 Restarts: a learner started on a run directory resumes from the newest checkpoint there
 (networks, targets, optimisers, alpha, update count, replay buffer, per-actor accounts)
 and broadcasts its weights at once. Its receipts and metrics carry ``incarnation``
 (microseconds since the epoch at start) so actors can tell a restarted learner from the
 one they knew: its weight versions and delivery receipts start again from the
-checkpoint's counts.
-Transitions received after the last checkpoint died with the old process; the actors'
-next batches show them as a sequence gap (``transitions_lost``).
+checkpoint's counts. Nothing it had received is lost with the old process: the
+receipts tell each actor how far the newest checkpoint holds its stream
+(``durable_step``), the actor keeps every batch beyond that, and sends them again from
+the restored ``next_step`` (:mod:`actors.outbox`).
 """
 
 from __future__ import annotations
@@ -67,18 +71,22 @@ from learner.checkpoint import (
     checkpoint_path,
     latest_checkpoint,
     load_checkpoint,
+    load_rejections,
     prune_checkpoints,
     save_checkpoint,
+    save_rejections,
 )
 from learner.credit import CreditLedger
-from learner.ingest import Ingest
-from learner.replay import ReplayBuffer, ReplayError
+from learner.ingest import Ingest, IngestLimits
+from learner.replay import ReplayBuffer
 from protocol.keys import Keys
 from protocol.messages import (
     NO_LIMIT,
     NO_POLICY,
+    BoundsError,
     Metrics,
     PolicyWeights,
+    ProtocolError,
     Receipts,
     TransitionBatch,
 )
@@ -94,6 +102,9 @@ RECEIPTS_PERIOD_S = 0.1  # receipts: the actors' credit; keep it short
 FIFO_CAPACITY = 8  # batches queued between Zenoh and the main loop: small, so a
 # learner that stops draining (rate limiter) holds the actors back quickly
 UPDATES_PER_TURN = 16  # updates between two drains of the FIFO (keeps ingest latency low)
+IDLE_S = 1.0  # an actor silent this long with transitions not checkpointed (it finished,
+# or its outbox is full): checkpoint, so that it may stop or go on
+CHECKPOINT_GAP_S = 2.0  # the least time between two checkpoints made for durability
 
 
 class Learner:
@@ -108,9 +119,16 @@ class Learner:
         torch.set_num_threads(lc.threads)
         torch.manual_seed(cfg.run.seed)
         self.obs_dim = obs_dim(cfg.env.n_beams)
+        terminal = max(abs(cfg.reward.r_arrive), abs(cfg.reward.r_collision))
+        if terminal > lc.reward_limit:
+            raise ValueError(f"learner.reward_limit {lc.reward_limit:g} is below the "
+                             f"configured terminal reward {terminal:g} (reward.r_arrive / "
+                             f"r_collision): every such transition would be rejected")
         self.agent: Agent = make_agent(cfg, self.obs_dim, ACT_DIM)
         self.buffer = ReplayBuffer(lc.replay_capacity, self.obs_dim, ACT_DIM, seed=cfg.run.seed)
-        self.ingest = Ingest(self.keys, self.buffer)
+        self._live: set[int] = set()  # actor ids holding a liveliness token
+        self.ingest = Ingest(self.keys, self.buffer, IngestLimits.from_config(cfg),
+                             alive=self._live.__contains__)
         self.credit = CreditLedger()
         self.broadcasts = 0
         self.incarnation = time.time_ns() // 1000  # tells actors this is a new process
@@ -122,6 +140,11 @@ class Learner:
         self._owed_sum, self._owed_samples = 0, 0  # owed at each receipt, for the mean
         self._last_policy: bytes | None = None
         self._policy_lock = threading.Lock()
+        self._last_checkpoint = time.monotonic()
+        self._silent: dict[int, tuple[int, float]] = {}  # actor id -> (its newest batch,
+        # since when)
+        self._rejections_saved = 0  # ingest.rejected when last written to disk
+        self._credit_cap = 0  # of the newest receipts
         if resume:
             self._resume()
 
@@ -132,12 +155,20 @@ class Learner:
         self._receipts = receipts_publisher(session, self.keys)
         self._latest = session.declare_queryable(self.keys.weights_latest, self._on_latest)
         self._token = declare_alive(session, self.keys, "learner", 0)
-        self._watcher = AliveWatcher(
-            session, self.keys, "actor",
-            on_join=lambda role, i: log.info("actor %s joined", i),
-            on_leave=lambda role, i: log.info("actor %s left", i))
+        self._watcher = AliveWatcher(session, self.keys, "actor", on_join=self._actor_joined,
+                                     on_leave=self._actor_left)
         if self.resumed_from is not None and self.agent.updates > 0:
             self.broadcast()  # actors holding older weights switch to ours at once
+
+    def _actor_joined(self, role: str, ident: int | str) -> None:  # Zenoh thread
+        if isinstance(ident, int):
+            self._live.add(ident)
+        log.info("actor %s joined", ident)
+
+    def _actor_left(self, role: str, ident: int | str) -> None:  # Zenoh thread
+        if isinstance(ident, int):
+            self._live.discard(ident)
+        log.info("actor %s left", ident)
 
     # -- state --------------------------------------------------------------------------
 
@@ -147,11 +178,15 @@ class Learner:
 
     def _resume(self) -> None:
         path = latest_checkpoint(self.run_dir)
-        if path is None:
+        if path is None:  # (rejections counted before a first checkpoint are kept)
+            self.ingest.restore_rejections(load_rejections(self.run_dir))
+            self._rejections_saved = self.ingest.rejected
             return
         state = load_checkpoint(path, self.agent,
                                 self.buffer if self.cfg.learner.save_replay else None)
         self.ingest.restore(state["counters"])
+        self.ingest.restore_rejections(load_rejections(self.run_dir))
+        self._rejections_saved = self.ingest.rejected
         self.broadcasts = int(state["counters"].get("broadcasts", 0))
         self.resumed_from = str(path)
         self.resumed_updates = self.agent.updates
@@ -159,12 +194,45 @@ class Learner:
                  path.name, self.agent.updates, len(self.buffer))
 
     def checkpoint(self) -> Path:
-        """Write ``checkpoints/ckpt-<updates>.pt`` atomically; keep the newest few."""
+        """Write ``checkpoints/ckpt-<updates>.pt`` atomically; keep the newest few. What
+        it holds is durable from now on (the receipts' ``durable_step``)."""
+        self.save_rejections()
         path = save_checkpoint(checkpoint_path(self.run_dir, self.agent.updates), self.agent,
                                self.buffer if self.cfg.learner.save_replay else None,
                                self.counters(), self.cfg)
+        self.ingest.mark_durable()
+        self._last_checkpoint = time.monotonic()
         prune_checkpoints(self.run_dir, self.cfg.learner.keep_checkpoints)
         return path
+
+    def save_rejections(self) -> None:
+        """Write the rejection counts to ``checkpoints/rejections.json`` if they grew."""
+        if self.ingest.rejected != self._rejections_saved:
+            save_rejections(self.run_dir, self.ingest.rejections())
+            self._rejections_saved = self.ingest.rejected
+
+    def durability_due(self, now: float) -> bool:
+        """Whether to checkpoint now (at most every CHECKPOINT_GAP_S) for the actors'
+        sake: one has sent half its outbox (``actors.resend_buffer``) since the last
+        checkpoint (it would pause once it is full), or a live one with credit to send
+        has been silent IDLE_S with transitions not checkpointed (it waits to stop). An
+        actor the credit holds back is not waited for: slow updates cost no checkpoints."""
+        if now - self._last_checkpoint < CHECKPOINT_GAP_S:
+            return False
+        due = False
+        unlimited = self.headroom() == NO_LIMIT
+        chunk = max(1, min(self.cfg.actors.batch_size, self._credit_cap // 2))
+        for i, backlog in self.ingest.undurable().items():
+            newest = self.ingest.last_batch(i)
+            seen, since = self._silent.get(i, (-1, now))
+            if newest != seen:
+                self._silent[i] = (newest, now)
+            elif now - since >= IDLE_S and i in self._live and (
+                    unlimited or self.credit.grants.get(i, 0) - self.ingest.accounts[i].next_step
+                    >= chunk):
+                due = True
+            due |= backlog >= self.cfg.actors.resend_buffer // 2
+        return due
 
     # -- ingest -------------------------------------------------------------------------
 
@@ -252,10 +320,12 @@ class Learner:
             self._owed_sum += owed
             self._owed_samples += 1
         live = [i for _, i in self._watcher.members() if isinstance(i, int)]
-        return self.credit.receipts(
+        receipts = self.credit.receipts(
             incarnation=self.incarnation, updates=self.agent.updates, owed_updates=owed,
             headroom=self.headroom(), budget=self.credit_budget(), live=live,
             accounts=self.ingest.accounts)
+        self._credit_cap = receipts.credit_cap
+        return receipts
 
     def publish_receipts(self) -> None:
         self._last_receipts = time.monotonic()
@@ -292,6 +362,7 @@ class Learner:
         return (self.agent.updates - u0) / max(time.monotonic() - t0, 1e-9)
 
     def publish_metrics(self, values: dict[str, Any]) -> None:
+        self.save_rejections()  # what a metrics message reports outlives a crash
         self._metrics.put(Metrics("learner", values).encode())
 
     # -- the loop -----------------------------------------------------------------------
@@ -299,7 +370,7 @@ class Learner:
     def run(self, stop: threading.Event) -> dict[str, Any]:
         """Run until ``stop`` is set; then drain what is in flight, checkpoint, report."""
         lc = self.cfg.learner
-        last_metrics = last_ckpt = time.monotonic()
+        last_metrics = last_ckpt = last_durable = time.monotonic()
         updates_at_metrics = self.agent.updates
         while not stop.is_set():
             took = self.drain()
@@ -316,9 +387,12 @@ class Learner:
                 rate = (self.agent.updates - updates_at_metrics) / (now - last_metrics)
                 self.publish_metrics(self.metrics(rate))
                 last_metrics, updates_at_metrics = now, self.agent.updates
-            if now - last_ckpt >= lc.checkpoint_every_s:
+            if now - last_ckpt >= lc.checkpoint_every_s or (
+                    now - last_durable >= RECEIPTS_PERIOD_S and self.durability_due(now)):
                 self.checkpoint()
                 last_ckpt = now
+            if now - last_durable >= RECEIPTS_PERIOD_S:
+                last_durable = now
         return self.shutdown()
 
     def shutdown(self) -> dict[str, Any]:
@@ -379,14 +453,18 @@ def run_learner(config_toml: str, run_dir: str, handle_sigint: bool = False,
 
 
 def warm_start(learner: Learner, batches: Iterable[TransitionBatch]) -> int:
-    """Fill the replay buffer from recorded transition batches (e.g. of an MCAP log)."""
+    """Fill the replay buffer from recorded transition batches (e.g. of an MCAP log),
+    checked against the learner's bounds (not accounted: they are a log, not a stream)."""
     added = 0
     for batch in batches:
         try:
+            learner.ingest.limits.check(batch)
             added += learner.buffer.add_batch(batch.obs, batch.action, batch.reward,
                                               batch.next_obs, batch.terminated,
                                               batch.actor_id, batch.policy_version)
-        except ReplayError as exc:
+        except BoundsError as exc:
+            learner.ingest.reject(batch.actor_id, "out_of_bounds", str(exc))
+        except (ProtocolError, ValueError) as exc:  # ReplayError is a ValueError
             learner.ingest.reject(batch.actor_id, "invalid_values", str(exc))
     log.info("warm start: %d transitions", added)
     return added
