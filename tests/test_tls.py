@@ -1,7 +1,8 @@
 """TLS with mutual authentication and access control, with the shipped templates
 (``deploy/tls/``) and certificates made by ``zenav certs``: a real router process, real
 sessions. Without a certificate of our CA nobody connects; with an actor certificate
-nobody can pose as the learner; the roles train with exactly the rights they are given.
+nobody can pose as the learner; with per-id actor certificates (``--actor-ids``) no
+actor can write as another; the roles train with exactly the rights they are given.
 """
 
 from __future__ import annotations
@@ -33,9 +34,19 @@ def pki(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture
-def tls_router(pki):
-    """A router process with ``router.json5`` (TLS, mTLS, ACL) on a free port."""
+@pytest.fixture(scope="module")
+def pki_ids(tmp_path_factory) -> Path:
+    """As ``pki``, with actor certificates per id range: ``actor-0-1`` and ``actor-5``."""
+    out = tmp_path_factory.mktemp("pki-ids")
+    parser = argparse.ArgumentParser()
+    certs.add_arguments(parser)
+    assert certs.run(parser.parse_args(["--out", str(out), "--hosts", "localhost,127.0.0.1",
+                                        "--actor-ids", "0-1,5"])) == 0
+    return out
+
+
+def _serve(pki: Path):
+    """A router process with ``pki``'s ``router.json5`` (TLS, mTLS, ACL) on a free port."""
     endpoint = "tls/127.0.0.1:" + free_tcp_endpoint().rsplit(":", 1)[1]
     cfg = fast_config("tls", [endpoint], f"zenoh.config_file={json.dumps(str(pki / 'router.json5'))}")
     with Roles() as roles:
@@ -43,6 +54,16 @@ def tls_router(pki):
         client = config(pki, "recorder", endpoint)
         assert wait_for(lambda: _can_open(client), 30), "the TLS router did not come up"
         yield endpoint, roles
+
+
+@pytest.fixture
+def tls_router(pki):
+    yield from _serve(pki)
+
+
+@pytest.fixture
+def tls_router_ids(pki_ids):
+    yield from _serve(pki_ids)
 
 
 def config(pki: Path, role: str | None, endpoint: str, *extra: str):
@@ -160,3 +181,54 @@ def test_the_roles_train_over_tls_with_access_control(pki, tls_router, tmp_path)
         m = obs.latest["learner"]
         assert m["transitions_rejected"] == 0 and m["actors_alive"] == 1
         assert obs.get("actor-0", "weights_received") >= 1
+
+
+def test_an_actor_certificate_writes_only_as_its_own_actor_ids(pki_ids, tls_router_ids):
+    """``actor-0-1`` may put transitions, episodes, metrics and hold tokens as actors 0
+    and 1 only; as actor 5 (``actor-5``'s) or 2 (nobody's) it reaches nobody."""
+    endpoint, _ = tls_router_ids
+    run = "zenav/tls"
+    assert sorted(p.name for p in pki_ids.glob("actor*.pem")) == [
+        "actor-0-1-key.pem", "actor-0-1.pem", "actor-5-key.pem", "actor-5.pem"]
+    sessions = {role: open_session(config(pki_ids, role, endpoint), role)
+                for role in ("learner", "actor-0-1", "actor-5", "recorder")}
+    heard: list[str] = []
+    tokens: list[str] = []
+    try:
+        sessions["recorder"].declare_subscriber(f"{run}/**", lambda s: heard.append(
+            str(s.key_expr)))
+        sessions["learner"].liveliness().declare_subscriber(
+            f"{run}/alive/actor/*", lambda s: tokens.append(str(s.key_expr)), history=True)
+        time.sleep(1.0)  # declarations reach the router
+        mine, other = sessions["actor-0-1"], sessions["actor-5"]
+        for kind in ("transitions", "episodes", "camera"):
+            for i in (0, 1, 2, 5):
+                mine.put(f"{run}/{kind}/{i}", b"x")
+        for i in (0, 1, 2, 5):
+            mine.put(f"{run}/metrics/actor-{i}", b"x")
+        other.put(f"{run}/transitions/5", b"x")
+        kept = [mine.liveliness().declare_token(f"{run}/alive/actor/{i}") for i in (1, 5)]
+        expected = sorted([f"{run}/{kind}/{i}" for kind in ("transitions", "episodes",
+                                                              "camera") for i in (0, 1)]
+                          + [f"{run}/metrics/actor-{i}" for i in (0, 1)]
+                          + [f"{run}/transitions/5"])
+        assert wait_for(lambda: len(heard) >= len(expected) and tokens, 10), heard
+        time.sleep(0.5)  # anything forged would have arrived by now
+        assert sorted(heard) == expected
+        assert tokens == [f"{run}/alive/actor/1"]
+        assert len(kept) == 2
+    finally:
+        for s in sessions.values():
+            s.close()
+
+
+def test_actors_train_over_tls_with_per_id_certificates(pki_ids, tls_router_ids, tmp_path):
+    endpoint, roles = tls_router_ids
+    roles.learner(config(pki_ids, "learner", endpoint), tmp_path / "run")
+    roles.actor(config(pki_ids, "actor-0-1", endpoint), 1)
+    with Observer(config(pki_ids, "recorder", endpoint)) as obs:
+        obs.wait(lambda: obs.get("learner", "actor1_received", 0) > 200
+                 and obs.get("actor-1", "policy_version", -1) > 0, 90,
+                 "actor 1 training through the per-id ACL")
+        m = obs.latest["learner"]
+        assert m["transitions_rejected"] == 0 and m["actors_alive"] == 1
