@@ -22,7 +22,7 @@ import pytest
 import torch
 import zenoh
 
-from learner.checkpoint import latest_checkpoint, load_checkpoint
+from learner.checkpoint import checkpoint_counters, latest_checkpoint, load_checkpoint
 from learner import make_agent
 from learner.replay import ReplayBuffer
 from protocol.keys import Keys
@@ -119,13 +119,91 @@ def test_learner_sigkill_restarts_from_its_checkpoint(router, tmp_path):
                  and obs.get("learner", "updates") > saved["updates"] + 40, 60,
                  "the actor to switch to the new learner and training to go on")
         m = obs.latest["learner"]
-        assert m["transitions_lost"] > 0  # sent while no learner listened, or since ckpt
-        assert m["transitions_sent_seen"] == m["transitions_received"] + m["transitions_lost"]
+        # What the old process received after its checkpoint, and what the actor made
+        # while no learner was alive, came again from the actor's outbox: no gap.
+        assert m["transitions_lost"] == 0 and m["sequence_gaps"] == 0
+        assert obs.get("actor-0", "transitions_resent") > 0
+        assert m["transitions_sent_seen"] == m["transitions_received"]
         assert m["transitions_rejected"] == 0
         # The optimisers went on from the checkpoint's: Adam's step counts continue.
         obs.wait(lambda: (latest_checkpoint(run_dir) or ckpt) != ckpt, 15, "a new checkpoint")
         later = restore(cfg, latest_checkpoint(run_dir))
         assert later["adam_steps"] - saved["adam_steps"] == later["updates"] - saved["updates"]
+
+
+def test_learner_sigkill_loses_nothing_and_keeps_its_rejections(router, tmp_path):
+    """Two actors of 2,500 steps each; hostile batches counted after a checkpoint; the
+    learner SIGKILLed mid-run and started again only once both actors have made all
+    their steps (they wait for it, ``actors.finish_wait_s``). Every transition made is
+    received exactly once (sent = received, lost = 0, nothing unconfirmed) and the
+    rejections counted by the killed process are still counted."""
+    steps = 2500
+    run_dir = tmp_path / "run"
+    cfg = fast_config("f-lossless", [router])  # a checkpoint every second
+    keys = Keys(cfg.run.name)
+    with Roles() as roles, Observer(cfg) as obs:
+        learner = roles.learner(cfg, run_dir)
+        for i in (0, 1):
+            roles.actor(cfg, i, steps)
+        obs.wait(lambda: min(obs.get(f"actor-{i}", "env_steps", 0) for i in (0, 1)) > 600
+                 and obs.get("learner", "updates", 0) > 0, STARTUP_S, "training")
+        attacker = open_session(cfg, "attacker")
+        try:
+            pub = transitions_publisher(attacker, keys, 9)
+            assert wait_matching(pub, 10)
+            for seq in range(5):  # actor 9 holds no liveliness token: not admitted
+                pub.put(batch(9, seq).encode())
+            for _ in range(7):
+                pub.put(b"\xc1junk")
+            obs.wait(lambda: obs.get("learner", "transitions_rejected", 0) == 12, 10,
+                     "12 rejections reported")
+        finally:
+            attacker.close()
+        got = obs.get("learner", "transitions_received")
+        roles.kill(learner)  # the checkpoint is from before those; the metrics said them
+        obs.wait(lambda: all(obs.get(f"actor-{i}", "env_steps", 0) >= steps
+                             for i in (0, 1)), 60, "the actors to make all their steps")
+        assert all(obs.get(f"actor-{i}", "final") is False for i in (0, 1)), \
+            "an actor stopped without the learner"
+        learner = roles.learner(cfg, run_dir)  # resumes from its checkpoint
+        obs.wait(lambda: all(obs.get(f"actor-{i}", "final") is True for i in (0, 1)), 90,
+                 "both actors to hand over everything and stop")
+        assert roles.stop(learner) == 0
+    report = json.loads((run_dir / "learner.json").read_text())
+    sent = sum(obs.latest[f"actor-{i}"]["transitions_sent"] for i in (0, 1))
+    unconfirmed = sum(obs.latest[f"actor-{i}"]["transitions_unconfirmed"] for i in (0, 1))
+    resent = sum(obs.latest[f"actor-{i}"]["transitions_resent"] for i in (0, 1))
+    print(f"learner SIGKILL: sent {sent} = received {report['transitions_received']} + lost "
+          f"{report['transitions_lost']} + unconfirmed {unconfirmed}; {resent} resent "
+          f"(received {got} before the kill); rejected {report['transitions_rejected']}")
+    assert sent == 2 * steps
+    assert report["transitions_received"] == sent and report["transitions_lost"] == 0
+    assert unconfirmed == 0 and report["sequence_gaps"] == 0 and resent > 0
+    assert report["transitions_rejected"] == 12
+    assert (report["rejected_not_alive"], report["rejected_malformed"]) == (5, 7)
+    assert report["buffer_size"] == sent  # once each: the buffer holds 8192
+
+
+def test_an_actor_whose_learner_does_not_come_back_reports_what_it_kept(router, tmp_path):
+    """The learner SIGKILLed for good: the actor makes its steps, waits
+    ``actors.finish_wait_s`` (2 s here) and stops, reporting every transition the
+    learner's checkpoints do not hold as unconfirmed."""
+    cfg = fast_config("f-gone", [router], "actors.finish_wait_s=2.0")
+    with Roles() as roles, Observer(cfg) as obs:
+        learner = roles.learner(cfg, tmp_path / "run")
+        actor = roles.actor(cfg, 0, 1500)
+        obs.wait(lambda: obs.get("actor-0", "env_steps", 0) > 500, STARTUP_S, "training")
+        roles.kill(learner)
+        obs.wait(lambda: obs.get("actor-0", "final") is True, 60,
+                 "the actor to give up on the learner")
+        actor.join(10)
+        assert actor.exitcode == 0
+        a = obs.latest["actor-0"]
+        assert a["transitions_sent"] == 1500
+        ckpt = latest_checkpoint(tmp_path / "run")
+        durable = checkpoint_counters(ckpt).get("actor.0.next_step", 0) if ckpt else 0
+        # (the newest checkpoint, or one older if its receipts died with the learner)
+        assert a["transitions_unconfirmed"] >= 1500 - durable > 0
 
 
 def restore(cfg, path: Path) -> dict:
@@ -224,9 +302,11 @@ def test_hostile_input_to_the_learner_process(router, tmp_path):
         roles.learner(cfg, tmp_path / "run")
         obs.wait(lambda: obs.alive("learner") == [0], STARTUP_S, "the learner")
         attacker = open_session(cfg, "attacker")
+        token = attacker.liveliness().declare_token(keys.alive("actor", 7))
         try:
             pub = transitions_publisher(attacker, keys, 7)
             assert wait_matching(pub, 10)
+            obs.wait(lambda: obs.get("learner", "actors_alive") == 1, 10, "actor 7 alive")
             pub.put(batch(7, 0, n=16).encode())  # a real batch first: actor 7 is known
             obs.wait(lambda: obs.get("learner", "actor7_received") == 16, 10, "batch 0")
             expected: dict[str, int] = {}
@@ -240,12 +320,12 @@ def test_hostile_input_to_the_learner_process(router, tmp_path):
                             "transitions/99999999999999999999"):
                 attacker.put(f"{keys.prefix}/{bad_key}", batch(7, 0).encode(), **BLOCK)
             expected["bad_key"] = 4
-            # Unknown actor ids: valid batches of 520 made-up actors. The first 511 are
-            # accounted (with actor 7, 512: the limit), the rest refused, so the
-            # accounting and metrics/learner stay bounded.
+            # Unknown actor ids: valid batches of 520 made-up actors that hold no
+            # liveliness token: none is accounted (tests/test_hostile_learner.py has the
+            # table limit), so the accounting and metrics/learner stay bounded.
             for i in range(1000, 1520):
                 attacker.put(keys.transitions(i), batch(i, 0, n=1).encode(), **BLOCK)
-            expected["too_many_actors"] = 520 - 511
+            expected["not_alive"] = 520
             # A flood: 5,000 garbage messages as fast as the transport takes them.
             for _ in range(5000):
                 pub.put(b"\xc1flood")
@@ -265,11 +345,12 @@ def test_hostile_input_to_the_learner_process(router, tmp_path):
             m = obs.latest["learner"]
             for reason, n in expected.items():
                 assert m[f"rejected_{reason}"] == n, (reason, m[f"rejected_{reason}"], n)
-            assert m["buffer_size"] == 32 + 511  # actor 7's rows and the 511 1-row batches
+            assert m["buffer_size"] == 32  # actor 7's rows alone
             assert m["actor7_received"] == 32 and m["actor7_gaps"] == 0
-            assert sum(1 for k in m if re.fullmatch(r"actor\d+_received", k)) == 512
+            assert sum(1 for k in m if re.fullmatch(r"actor\d+_received", k)) == 1
             assert len(tokens) == 3
         finally:
+            token.undeclare()
             attacker.close()
         assert roles.procs[0].is_alive()  # nothing crashed it
 

@@ -75,10 +75,12 @@ class Roles:
 
         return self.start(run_learner, cfg.to_toml(), str(run_dir), name="learner")
 
-    def actor(self, cfg: RunConfig, actor_id: int) -> mp.process.BaseProcess:
+    def actor(self, cfg: RunConfig, actor_id: int, steps: int | None = None
+              ) -> mp.process.BaseProcess:
+        """Actor ``actor_id``, until stopped or for ``steps`` env steps."""
         from actors.process import run_actor
 
-        return self.start(run_actor, cfg.to_toml(), actor_id, None, name=f"actor-{actor_id}")
+        return self.start(run_actor, cfg.to_toml(), actor_id, steps, name=f"actor-{actor_id}")
 
     def router(self, cfg: RunConfig, listen: list[str]) -> mp.process.BaseProcess:
         return self.start(serve_router, listen, cfg.to_toml(), name="router")
@@ -178,7 +180,8 @@ def exit_with(code: int) -> None:
 
 METRIC_KEYS = ("updates", "transitions_received", "transitions_lost", "sequence_gaps",
                "transitions_sent_seen", "transitions_rejected", "env_steps",
-               "transitions_sent", "learner_alive", "final", "policy_version")
+               "transitions_sent", "transitions_resent", "transitions_unconfirmed",
+               "learner_alive", "final", "policy_version")
 
 
 def observe(connect: str, run: str, out: str) -> None:

@@ -225,8 +225,10 @@ def test_learner_and_actors_on_two_hosts_survive_a_link_cut(two_hosts, tmp_path,
               f"~{sent_during - lost_during} delayed; final {final['transitions_received']} "
               f"received + {final['transitions_lost']} lost = {sent} sent")
         assert stall_s < cut_s + 15
-        if cut_s > 10.0:  # past the lease: the session was dropped, batches were lost
-            assert lost_during > 0 and final["sequence_gaps"] > before["sequence_gaps"]
+        assert lost_during == 0 and final["sequence_gaps"] == before["sequence_gaps"]
+        if cut_s > 10.0:  # past the lease: the session was dropped; the actors kept what
+            # they made (their outbox) and sent it again from the learner's next step
+            assert sum(newest(rows, f"actor-{i}")["transitions_resent"] for i in (0, 1)) > 0
     finally:
         hosts.stop("observer", 5) if "observer" in hosts.procs else None
         hosts.close()
