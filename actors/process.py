@@ -114,10 +114,12 @@ class ActorStats:
     throttled_s: float = 0.0  # time spent waiting for the learner's receipts (credit)
     throttle_waits: int = 0  # times the rate limiter held this actor
     started: float = field(default_factory=time.monotonic)
+    ended: float | None = None  # when acting ended (the stop's wait is not acting)
 
     def values(self) -> dict[str, int | float | bool]:
-        elapsed = max(time.monotonic() - self.started, 1e-9)
-        v = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "started"}
+        elapsed = max((self.ended or time.monotonic()) - self.started, 1e-9)
+        v = {k: getattr(self, k) for k in self.__dataclass_fields__
+             if k not in ("started", "ended")}
         v["env_steps_per_s"] = self.env_steps / elapsed
         v["pid"] = os.getpid()
         return v
@@ -499,6 +501,7 @@ class Actor:
         try:
             if self.wait_for_learner(stop):
                 self._act(stop, max_steps)
+            self.stats.ended = time.monotonic()
             self._flush()
             self.wait_delivered(self.cfg.actors.finish_wait_s)  # (metrics go on meanwhile)
         except self._stopped_errors as exc:  # stopped while waiting for the depth service

@@ -86,6 +86,12 @@ class IngestLimits:
     obs_low: np.ndarray | None = None
     obs_high: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        if self.obs_low is not None:  # |obs - centre| <= half width: one pass, no min/max
+            centre, half = (self.obs_high + self.obs_low) / 2, (self.obs_high - self.obs_low) / 2
+            object.__setattr__(self, "_box", (centre.astype(np.float32),
+                                              half.astype(np.float32)))
+
     @classmethod
     def from_config(cls, cfg) -> IngestLimits:
         """The limits of a run configuration (``deploy.runtime.config.RunConfig``)."""
@@ -103,12 +109,17 @@ class IngestLimits:
                               f"{self.reward_limit:g}, got [{r.min():.4g}, {r.max():.4g}]")
         if self.obs_low is None or msg.obs.shape[1] != self.obs_low.shape[0]:
             return  # (a wrong width is the replay buffer's invalid_values)
-        for name in ("obs", "next_obs"):
-            a = getattr(msg, name)
-            if (a < self.obs_low).any() or (a > self.obs_high).any():
+        centre, half = self._box
+        both = np.concatenate((msg.obs, msg.next_obs))
+        both -= centre
+        np.abs(both, out=both)
+        if not (both <= half).all():
+            for name in ("obs", "next_obs"):
+                a = getattr(msg, name)
                 bad = np.flatnonzero(((a < self.obs_low) | (a > self.obs_high)).any(0))
-                raise BoundsError(f"transitions.{name}: entries {bad.tolist()[:8]} outside "
-                                  f"the observation box")
+                if bad.size:
+                    raise BoundsError(f"transitions.{name}: entries {bad.tolist()[:8]} "
+                                      f"outside the observation box")
 
 
 @dataclass
@@ -264,13 +275,10 @@ class Ingest:
         """Account for a decoded, bounds-checked batch and insert it; returns rows added
         (0 when rejected)."""
         actor_id = msg.actor_id
-        try:
-            self.buffer.check_decoded(msg.obs, msg.action, msg.reward)
-        except ReplayError as exc:
-            self.reject(actor_id, "invalid_values", str(exc))
-            return 0
         acct = self.accounts.get(actor_id)
         if acct is None:
+            if not self._valid(msg):
+                return 0
             if self.alive is not None and not self.alive(actor_id):
                 self.reject(None, "not_alive", f"actor {actor_id} holds no liveliness token")
                 return 0
@@ -288,12 +296,18 @@ class Ingest:
             before = _place(anchor, msg.stream, msg.seq, msg.first_step, self.limits)
             undo = before == "next" or (before in _PLACED and place not in _PLACED)
         if place not in _PLACED and not undo:
-            self.reject(actor_id, place, f"actor {actor_id} stream {msg.stream} seq "
-                        f"{msg.seq} step {msg.first_step}; expected stream {acct.stream} "
-                        f"seq {acct.next_seq} step {acct.next_step}")
+            if self._valid(msg):  # (an invalid batch is rejected as such, wherever it is)
+                self.reject(actor_id, place, f"actor {actor_id} stream {msg.stream} seq "
+                            f"{msg.seq} step {msg.first_step}; expected stream {acct.stream} "
+                            f"seq {acct.next_seq} step {acct.next_step}")
             return 0
-        n = self.buffer.add_batch(msg.obs, msg.action, msg.reward, msg.next_obs,
-                                  msg.terminated, actor_id, msg.policy_version, checked=True)
+        try:  # (the buffer checks widths and the action range before writing anything)
+            n = self.buffer.add_batch(msg.obs, msg.action, msg.reward, msg.next_obs,
+                                      msg.terminated, actor_id, msg.policy_version,
+                                      checked=True)
+        except ReplayError as exc:
+            self.reject(actor_id, "invalid_values", str(exc))
+            return 0
         self.accounts[actor_id] = acct
         if undo:  # the discontinuity since the anchor came from another sender
             assert anchor is not None
@@ -332,6 +346,16 @@ class Ingest:
         if len(self._lag_pending) >= LAG_FOLD_BATCHES:
             self._fold_policy_lag()
         return n
+
+    def _valid(self, msg: TransitionBatch) -> bool:
+        """Whether ``msg`` fits the buffer (widths, action range); else rejected."""
+        try:
+            self.buffer.check_decoded(msg.obs, msg.action, msg.reward)
+        except ReplayError as exc:
+            self.reject(msg.actor_id if msg.actor_id in self.accounts else None,
+                        "invalid_values", str(exc))
+            return False
+        return True
 
     def _retire_one(self) -> bool:
         """Retire the longest silent account whose id is not alive (its counts go to

@@ -163,7 +163,7 @@ class ActorsSection:
                             "checkpoint holds them, to send again to a restarted learner "
                             "(about 200 bytes each); the actor pauses while it is full",
                             min=1024)
-    finish_wait_s: float = _f(60.0, "at stop, wait this long for a learner (one that is "
+    finish_wait_s: float = _f(30.0, "at stop, wait this long for a learner (one that is "
                               "down may come back) to receive and checkpoint what this "
                               "actor sent; what it did not is reported as unconfirmed",
                               min=0.0)
