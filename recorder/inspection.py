@@ -1,16 +1,17 @@
 """What is in a recording: topics, counts, time range, rates, per-actor transitions
 (batches, rows, sequence gaps) and episodes, and whether the file is complete.
 
-The per-actor accounting uses the TransitionBatch ``seq`` (+1 per batch from 0) and
-``first_step`` (the actor's env-step counter of row 0): missing sequence numbers are
-batches the recorder never saw; ``steps_missing`` are env steps inside the recorded
-span that no received batch covers.
+The per-actor accounting uses, per actor stream (a restarted actor starts a new one),
+the TransitionBatch ``seq`` (+1 per batch from 0) and ``first_step`` (the stream's
+env-step counter of row 0): missing sequence numbers are batches the recorder never saw;
+``steps_missing`` are env steps inside the recorded span that no received batch covers.
+A batch whose ``(stream, seq)`` is in the file already (a resend an older recorder
+wrote again) counts once, as a duplicate.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,13 +47,16 @@ class TopicStats:
 class ActorStats:
     """Transitions and episodes of one actor as recorded.
 
-    ``seqs`` (distinct batch sequence numbers), ``duplicates`` batches seen twice,
-    ``gaps`` (first, last) missing seq ranges, ``steps_first`` / ``steps_end`` the env
-    steps spanned (end exclusive), ``outcomes`` episode outcome counts."""
+    ``batches`` / ``transitions`` count each ``(stream, seq)`` once, ``duplicates`` the
+    repeats; ``streams`` distinct streams; ``seq_first`` / ``seq_last`` over all of
+    them; ``missing_batches``, ``gaps`` (first, last) missing seq ranges and
+    ``steps_missing`` within each stream, summed; ``steps_first`` / ``steps_end`` the
+    env steps spanned (end exclusive); ``outcomes`` episode outcome counts."""
 
     actor_id: int
     batches: int = 0
     transitions: int = 0
+    streams: int = 0
     seq_first: int | None = None
     seq_last: int | None = None
     missing_batches: int = 0
@@ -119,8 +123,8 @@ def inspect_log(path: str | Path) -> Inspection:
     reader = LogReader(path)
     topics: dict[str, TopicStats] = {}
     actors: dict[int, ActorStats] = {}
-    seqs: dict[int, Counter[int]] = {}
-    spans: dict[int, list[tuple[int, int]]] = {}
+    seqs: dict[int, dict[int, set[int]]] = {}  # actor -> stream -> seqs
+    spans: dict[int, dict[int, list[tuple[int, int]]]] = {}  # ... -> (first_step, rows)
     metrics: dict[str, dict[str, Any]] = {}
     invalid = 0
     start = end = None
@@ -144,10 +148,15 @@ def inspect_log(path: str | Path) -> Inspection:
             continue
         if isinstance(msg, TransitionBatch):
             a = actors.setdefault(msg.actor_id, ActorStats(msg.actor_id))
+            got = seqs.setdefault(msg.actor_id, {}).setdefault(msg.stream, set())
+            if msg.seq in got:
+                a.duplicates += 1
+                continue
+            got.add(msg.seq)
             a.batches += 1
             a.transitions += len(msg)
-            seqs.setdefault(msg.actor_id, Counter())[msg.seq] += 1
-            spans.setdefault(msg.actor_id, []).append((msg.first_step, len(msg)))
+            spans.setdefault(msg.actor_id, {}).setdefault(msg.stream, []).append(
+                (msg.first_step, len(msg)))
         elif isinstance(msg, EpisodeStats):
             a = actors.setdefault(msg.actor_id, ActorStats(msg.actor_id))
             a.episodes += 1
@@ -156,25 +165,30 @@ def inspect_log(path: str | Path) -> Inspection:
             a.outcomes[msg.outcome] = a.outcomes.get(msg.outcome, 0) + 1
         elif isinstance(msg, Metrics):
             metrics[msg.component] = dict(msg.values)
-    for aid, counter in seqs.items():
-        _account(actors[aid], counter, spans[aid])
+    for aid, streams in seqs.items():
+        _account(actors[aid], streams, spans[aid])
     return Inspection(reader.report, topics, dict(sorted(actors.items())), invalid, start,
                       end, metrics, reader.metadata.get(RECORDER_METADATA, {}))
 
 
-def _account(a: ActorStats, counter: Counter[int], spans: list[tuple[int, int]]) -> None:
-    """Fill the sequence and env-step accounting of one actor."""
-    ordered = sorted(counter)
-    a.seq_first, a.seq_last = ordered[0], ordered[-1]
-    a.duplicates = sum(c - 1 for c in counter.values())
-    a.missing_batches = (a.seq_last - a.seq_first + 1) - len(ordered)
-    for prev, cur in zip(ordered, ordered[1:]):
-        if cur > prev + 1 and len(a.gaps) < MAX_GAPS_LISTED:
-            a.gaps.append((prev + 1, cur - 1))
-    a.steps_first = min(s for s, _ in spans)
-    a.steps_end = max(s + n for s, n in spans)
-    covered = sum(n for s, n in set(spans))
-    a.steps_missing = max(a.steps_end - a.steps_first - covered, 0)
+def _account(a: ActorStats, streams: dict[int, set[int]],
+             spans: dict[int, list[tuple[int, int]]]) -> None:
+    """Fill the sequence and env-step accounting of one actor from its streams' distinct
+    seqs and (first_step, rows) spans."""
+    a.streams = len(streams)
+    a.seq_first = min(min(got) for got in streams.values())
+    a.seq_last = max(max(got) for got in streams.values())
+    a.steps_first = min(s for sp in spans.values() for s, _ in sp)
+    a.steps_end = max(s + n for sp in spans.values() for s, n in sp)
+    for stream in sorted(streams):
+        ordered = sorted(streams[stream])
+        a.missing_batches += (ordered[-1] - ordered[0] + 1) - len(ordered)
+        for prev, cur in zip(ordered, ordered[1:]):
+            if cur > prev + 1 and len(a.gaps) < MAX_GAPS_LISTED:
+                a.gaps.append((prev + 1, cur - 1))
+        sp = spans[stream]
+        span = max(s + n for s, n in sp) - min(s for s, _ in sp)
+        a.steps_missing += max(span - sum(n for _, n in sp), 0)
 
 
 def _fmt_bytes(n: int) -> str:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.codec import ProtocolError
+from recorder.dedupe import SeenBatches
 from recorder.reader import LogReader, ReadReport
 from protocol.messages import EpisodeStats, Metrics, TransitionBatch, decode
 
@@ -77,6 +78,7 @@ def load_curves(path: str | Path) -> Curves:
     episodes: list[tuple[int, float, int, int]] = []
     steps: list[tuple[int, int]] = []
     metrics: dict[str, dict[str, list[tuple[int, float]]]] = {}
+    seen = SeenBatches()
     for m in reader.messages(lambda t: t.startswith("zenav/")):
         if m.channel.message_encoding != "msgpack":
             continue
@@ -85,6 +87,8 @@ def load_curves(path: str | Path) -> Curves:
         except ProtocolError:
             continue
         if isinstance(msg, TransitionBatch):
+            if not seen.first(msg.actor_id, msg.stream, msg.seq):
+                continue  # a resend an older recorder wrote again
             steps.append((m.log_time_ns, len(msg)))
         elif isinstance(msg, EpisodeStats):
             episodes.append((m.log_time_ns, msg.episode_return, msg.goals_reached,

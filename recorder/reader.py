@@ -41,6 +41,7 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 
 from protocol.codec import ProtocolError
+from recorder.dedupe import SeenBatches
 from recorder.writer import CHANNEL_METADATA
 from protocol.messages import TransitionBatch, decode_transitions
 
@@ -143,7 +144,9 @@ class LogReader:
     """Front-to-back reader of one MCAP file (see the module doc); single pass.
 
     After iterating: :attr:`report` (how much was readable), :attr:`channels` (id ->
-    ChannelInfo), :attr:`metadata` (name -> dict, e.g. ``zenav``: run name and config)."""
+    ChannelInfo), :attr:`metadata` (name -> dict, e.g. ``zenav``: run name and config);
+    after :meth:`transitions`, :attr:`invalid_transitions` and
+    :attr:`duplicate_transitions`."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -153,6 +156,7 @@ class LogReader:
         self.channels: dict[int, ChannelInfo] = {}
         self.metadata: dict[str, dict[str, str]] = {}
         self.invalid_transitions = 0
+        self.duplicate_transitions = 0
         self._schemas: dict[int, Schema] = {}
 
     def messages(self, topic_filter: Callable[[str], bool] | None = None
@@ -277,13 +281,21 @@ class LogReader:
                              record.data)
 
     def transitions(self) -> Iterator[TransitionBatch]:
-        """Every valid TransitionBatch in the file, in file order (invalid payloads and
-        damaged parts are skipped: see :attr:`report` and :attr:`invalid_transitions`)."""
+        """Every valid TransitionBatch in the file once, in file order: invalid payloads,
+        damaged parts and repeats of an ``(actor_id, stream, seq)`` already yielded (an
+        older recorder wrote resent batches again) are skipped, see :attr:`report`,
+        :attr:`invalid_transitions` and :attr:`duplicate_transitions`."""
+        seen = SeenBatches()
         for m in self.messages(_is_transitions_topic):
             try:
-                yield decode_transitions(m.data)
+                batch = decode_transitions(m.data)
             except ProtocolError:
                 self.invalid_transitions += 1
+                continue
+            if seen.first(batch.actor_id, batch.stream, batch.seq):
+                yield batch
+            else:
+                self.duplicate_transitions += 1
 
 
 def _is_transitions_topic(topic: str) -> bool:
@@ -293,7 +305,7 @@ def _is_transitions_topic(topic: str) -> bool:
 
 def load_transitions(path: str | Path) -> Iterator[TransitionBatch]:
     """The recorded TransitionBatch messages of ``path`` for a warm start (``learner.
-    warm_start``); tolerant of damage. Use :class:`LogReader` to also get the report."""
+    warm_start``), each batch once; tolerant of damage. Use :class:`LogReader` to also get the report."""
     return LogReader(path).transitions()
 
 

@@ -4,6 +4,9 @@ A Zenoh subscriber with a FIFO handler queues samples; one writer thread drains 
 so Zenoh's threads never wait on the disk unless the queue is full (then the FIFO
 pushes back on the publishers: nothing is dropped). Per sample:
 
+- a TransitionBatch whose ``(actor_id, stream, seq)`` was recorded already (an actor
+  resending after a learner crash, :mod:`recorder.dedupe`) is counted in
+  ``duplicates`` and not written again, raw or derived;
 - the raw payload goes to channel ``<key expression>`` (``message_encoding="msgpack"``,
   jsonschema ``zenav.<MessageType>``), log time = receive time, publish time = the
   message's own ``sent_time_ns`` / ``time_ns`` (else the Zenoh timestamp, else receive
@@ -46,6 +49,7 @@ from protocol.codec import ProtocolError
 from deploy.runtime.config import RunConfig, config_from_toml
 from protocol.keys import Keys
 from recorder import foxglove as fg
+from recorder.dedupe import SeenBatches
 from recorder.schemas import (
     EPISODE_JSON_SCHEMA, METRICS_JSON_SCHEMA, json_schema, message_schemas,
 )
@@ -87,11 +91,13 @@ def message_time_ns(msg: Message) -> int | None:
 class RecordStats:
     """Counts of a recording: ``write`` (messages / bytes per channel, file size),
     ``received`` samples, ``invalid`` payloads that failed to decode (recorded raw
-    anyway), ``errors`` samples that raised while being recorded (logged, skipped)."""
+    anyway), ``duplicates`` transition batches received again (a resend: not written),
+    ``errors`` samples that raised while being recorded (logged, skipped)."""
 
     write: WriteStats = field(default_factory=WriteStats)
     received: int = 0
     invalid: int = 0
+    duplicates: int = 0
     errors: int = 0
 
     @property
@@ -124,6 +130,7 @@ class Recorder:
         self._scan = fg.ScanGeometry.from_config(cfg)
         self._prev_sent: dict[int, tuple[int, int]] = {}  # actor -> (seq, sent_time_ns)
         self._last_viz: dict[int, int] = {}  # actor -> row time (ns) last drawn
+        self._seen = SeenBatches()
         self.stats = RecordStats()
 
     def start(self) -> Recorder:
@@ -158,7 +165,8 @@ class Recorder:
             s = self.stats
             self._writer.add_metadata(RECORDER_METADATA, {
                 "received": str(s.received), "invalid": str(s.invalid),
-                "errors": str(s.errors), "wall_s": f"{time.monotonic() - self._t_start:.3f}",
+                "duplicates": str(s.duplicates), "errors": str(s.errors),
+                "wall_s": f"{time.monotonic() - self._t_start:.3f}",
                 "process_cpu_s": f"{time.process_time() - self._cpu_start:.3f}"})
             self._writer.close()
         if self._own_session and self._session is not None:
@@ -200,6 +208,10 @@ class Recorder:
             msg = None
             self.stats.invalid += 1
             log.warning("recorder: %s: undecodable payload recorded raw (%s)", key, exc)
+        if isinstance(msg, TransitionBatch) and not self._seen.first(
+                msg.actor_id, msg.stream, msg.seq):
+            self.stats.duplicates += 1
+            return
         kind, _ = key_kind(self.keys, key)
         publish_ns = (message_time_ns(msg) if msg is not None else None) or _zenoh_time_ns(
             sample) or recv_ns
@@ -320,8 +332,8 @@ def run_recorder(config_toml: str, out_path: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cfg = config_from_toml(config_toml, "zenav up recorder config")
     stats = record_until_stopped(cfg, out_path, stop_signals=(signal.SIGTERM,))
-    log.info("recorder: %s: %d messages, %d bytes", out_path, stats.total_messages,
-             stats.write.file_bytes)
+    log.info("recorder: %s: %d messages, %d bytes, %d duplicate batches not written",
+             out_path, stats.total_messages, stats.write.file_bytes, stats.duplicates)
 
 
 def _zenoh_time_ns(sample: zenoh.Sample) -> int | None:

@@ -31,7 +31,7 @@ def out_path(cfg_path: str, run_dir: str, out: str | None) -> Path:
 
 def _progress(elapsed_s: float, stats: RecordStats) -> None:
     print(f"  {elapsed_s:7.1f} s  {stats.received} received, {stats.total_messages} "
-          f"written", flush=True)
+          f"written, {stats.duplicates} duplicates", flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"zenav record: {path}: {stats.received} samples received in "
           f"{time.monotonic() - t0:.1f} s, {w.total_messages} messages on "
           f"{len(w.messages)} channels, {w.file_bytes / 1e6:.2f} MB; {stats.invalid} "
-          f"undecodable, {stats.errors} errors")
+          f"undecodable, {stats.duplicates} duplicate batches (resent, not written), "
+          f"{stats.errors} errors")
     for topic in sorted(w.messages):
         print(f"  {topic}: {w.messages[topic]}")
     return 0 if stats.errors == 0 else 1
