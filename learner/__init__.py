@@ -15,14 +15,20 @@ if TYPE_CHECKING:
 
 
 def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | None = None) -> Agent:
-    """The agent ``cfg.learner.algo`` names, built from its config section, on
-    ``device`` (default ``cfg.learner.device``)."""
+    """The agent ``cfg.learner.algo`` names, computing its updates the way
+    ``cfg.learner.backend`` names, built from its config section, on ``device`` (default
+    ``cfg.learner.device``)."""
+    from learner.compiled import CompiledDDPG, CompiledSAC
     from learner.ddpg import DDPG
+    from learner.handwritten import HandwrittenSAC
     from learner.sac import SAC
 
-    device = device or cfg.learner.device
-    if cfg.learner.algo == "sac":
-        return SAC(obs_dim, act_dim, cfg.sac, device)
-    if cfg.learner.algo == "ddpg":
-        return DDPG(obs_dim, act_dim, cfg.ddpg, device)
-    raise ValueError(f"learner.algo {cfg.learner.algo!r} is not 'sac' or 'ddpg'")
+    classes = {("sac", "autograd"): SAC, ("sac", "compiled"): CompiledSAC,
+               ("sac", "handwritten"): HandwrittenSAC,
+               ("ddpg", "autograd"): DDPG, ("ddpg", "compiled"): CompiledDDPG}
+    algo, backend = cfg.learner.algo, cfg.learner.backend
+    if (algo, backend) not in classes:
+        raise ValueError(f"learner.algo {algo!r} with learner.backend {backend!r}: no such "
+                         f"learner (have {sorted(classes)})")
+    section = cfg.sac if algo == "sac" else cfg.ddpg
+    return classes[algo, backend](obs_dim, act_dim, section, device or cfg.learner.device)

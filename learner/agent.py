@@ -12,6 +12,8 @@ means since its previous call.
 from __future__ import annotations
 
 import copy
+import ctypes
+import ctypes.util
 import warnings
 from abc import ABC, abstractmethod
 from typing import Any
@@ -20,7 +22,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner.optim import FusedAdam
 from protocol.policy import ExportedPolicy
 
 
@@ -35,6 +36,31 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt() parameters
+_kept = False
+
+
+def keep_freed_memory() -> None:
+    """Make glibc's malloc keep freed memory for the next allocation (once per process).
+
+    An update allocates its activations and gradients afresh (MBs at 512 wide), and by
+    default glibc hands blocks over 128 KiB back to the kernel when freed, so the next
+    update faults every page in again and the kernel zeroes it: ~1,800 page faults per
+    512x512x512 update of the compiled backend, ~15 % of its time. Blocks up to 32 MiB
+    now come from the heap, which shrinks only past 1 GiB free. No-op without glibc.
+    """
+    global _kept
+    if _kept:
+        return
+    _kept = True
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)
+        libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+    except (OSError, AttributeError, TypeError):  # not glibc (macOS, musl): leave it
+        pass
+
+
 class Agent(ABC):
     """Common interface of :class:`learner.sac.SAC` and :class:`learner.ddpg.DDPG`.
 
@@ -43,6 +69,8 @@ class Agent(ABC):
     """
 
     algo: str
+    backend: str  # learner.backend: how update() computes gradients
+    layout = "linear"  # parameter layout in checkpoints: nn.Linear modules, torch.optim.Adam
     metric_names: tuple[str, ...]
     actor: nn.Module
     cfg: Any  # the algorithm's config section (SACSection / DDPGSection)
@@ -52,11 +80,12 @@ class Agent(ABC):
             raise ValueError(f"obs_dim and act_dim must be positive, got {obs_dim}, {act_dim}")
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.device = resolve_device(device)
+        keep_freed_memory()
         self.updates = 0
         self._metric_sum = torch.zeros(len(self.metric_names), device=self.device)
         self._metric_count = 0
         self._nets: dict[str, nn.Module] = {}
-        self._optims: dict[str, FusedAdam] = {}
+        self._optims: dict[str, torch.optim.Optimizer] = {}
 
     # -- the interface ------------------------------------------------------------------
 
@@ -78,9 +107,11 @@ class Agent(ABC):
         """Restart stateful exploration noise (an episode start); a no-op by default."""
 
     def spec(self) -> dict[str, Any]:
-        """What a checkpoint or exported policy must match: algo, dims, network shape."""
+        """What a checkpoint or exported policy must match: algo, dims, network shape and
+        parameter layout (the backend that wrote it is informational)."""
         return {"algo": self.algo, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
-                "hidden": list(self.cfg.hidden), "activation": self.cfg.activation}
+                "hidden": list(self.cfg.hidden), "activation": self.cfg.activation,
+                "layout": self.layout, "backend": self.backend}
 
     def metrics(self) -> dict[str, float]:
         """Means of the recorded metrics since the last call (one host sync); {} if none."""
@@ -109,7 +140,11 @@ class Agent(ABC):
         for k, m in self._nets.items():
             m.load_state_dict(state["nets"][k])
         for k, o in self._optims.items():
+            # lr / betas / eps stay as constructed: a resumed run takes them from its config
+            kept = [{h: g[h] for h in ("lr", "betas", "eps")} for g in o.param_groups]
             o.load_state_dict(state["optims"][k])
+            for g, h in zip(o.param_groups, kept):
+                g.update(h)
         self._load_extra_state(state["extra"])
         self.updates = int(state["updates"])
 
@@ -121,8 +156,10 @@ class Agent(ABC):
     def _load_extra_state(self, state: dict[str, Any]) -> None:
         pass
 
-    def _record(self, values: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-        stacked = torch.stack([v.detach().float() for v in values])
+    def _record(self, values: list[torch.Tensor] | torch.Tensor) -> dict[str, torch.Tensor]:
+        """Add one update's metrics (0-d tensors, or already stacked) to the running sum."""
+        stacked = (values.detach().float() if isinstance(values, torch.Tensor)
+                   else torch.stack([v.detach().float() for v in values]))
         self._metric_sum += stacked
         self._metric_count += 1
         self.updates += 1
@@ -142,6 +179,15 @@ class Agent(ABC):
     def _polyak(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
         """``target <- (1 - tau) target + tau online`` for all tensors in one foreach op."""
         torch._foreach_lerp_(target, online, tau)
+
+
+ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8  # Kingma & Ba, torch's defaults
+
+
+def make_adam(params: list[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """Adam (bias-corrected, no weight decay), fused: one kernel for all of ``params``
+    per step."""
+    return torch.optim.Adam(params, lr=lr, betas=ADAM_BETAS, eps=ADAM_EPS, fused=True)
 
 
 def frozen_copy(module: nn.Module) -> nn.Module:

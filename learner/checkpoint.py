@@ -214,6 +214,17 @@ def _check_spec(path: Path, theirs: dict[str, Any], mine: dict[str, Any]) -> Non
     if diff:
         detail = ", ".join(f"{k}: checkpoint {a!r} vs learner {b!r}" for k, (a, b) in diff.items())
         raise CheckpointError(f"{path}: network mismatch: {detail}")
+    # checkpoints from before learner.backend existed hold the hand-written layout
+    layout = theirs.get("layout", "stacked")
+    if layout != mine["layout"]:
+        raise CheckpointError(
+            f"{path}: parameter layout mismatch: the checkpoint holds {_LAYOUTS[layout]} "
+            f"(learner.backend = {theirs.get('backend', 'handwritten')}); this learner "
+            f"(learner.backend = {mine['backend']}) holds {_LAYOUTS[mine['layout']]}")
+
+
+_LAYOUTS = {"stacked": "flat stacked parameters and FusedAdam moments",
+            "linear": "nn.Linear parameters and torch.optim.Adam state"}
 
 
 def policy_from_checkpoint(path: str | Path) -> tuple[ExportedPolicy, RunConfig]:

@@ -3,10 +3,13 @@
 One :meth:`DDPG.update` on a minibatch of size ``B``:
 
 1. target  ``y = r + gamma (1 - terminated) Q'(s', mu'(s'))`` (target actor and critic);
-2. critic  ``L_Q = mean_B (Q(s, a) - y)^2``, ``dL/dQ = 2 (Q - y) / B``, by hand;
-3. actor   ``L_mu = -mean_B Q(s, mu(s))`` with the just-updated critic, whose input
-   gradient ``dQ/da`` is handed to the actor (no critic weight gradients);
+2. critic  ``L_Q = mean_B (Q(s, a) - y)^2``, one Adam step;
+3. actor   ``L_mu = -mean_B Q(s, mu(s))`` with the just-updated critic (whose weights
+   it does not train);
 4. Polyak  on both target networks.
+
+:class:`DDPG` is the autograd backend; ``learner.compiled.CompiledDDPG`` computes the same
+update as one compiled graph.
 
 Exploration noise is not part of the update: the exported policy carries it
 (``protocol.policy.ActionNoise``: Gaussian or Ornstein-Uhlenbeck) and actors apply it.
@@ -19,9 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from learner.agent import Agent
-from learner.networks import DeterministicActor, EnsembleCritic
-from learner.optim import FusedAdam
+from learner.agent import Agent, frozen_copy, make_adam
+from learner.networks import Critic, DeterministicActor
 from protocol.config import DDPGSection
 from protocol.policy import ActionNoise, ExportedPolicy
 
@@ -35,6 +37,7 @@ class DDPG(Agent):
     """
 
     algo = "ddpg"
+    backend = "autograd"
     metric_names = ("critic_loss", "actor_loss", "q_mean")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: DDPGSection, device: str = "cpu") -> None:
@@ -44,22 +47,11 @@ class DDPG(Agent):
         dev = self.device
         shape = (obs_dim, act_dim, cfg.hidden, cfg.activation)
         self.actor = DeterministicActor(*shape, device=dev)
-        self.actor_target = DeterministicActor(*shape, device=dev)
-        self.actor_target.load_state_dict(self.actor.state_dict())
-        self.critic = EnsembleCritic(*shape, n=1, device=dev)
-        self.critic_target = EnsembleCritic(*shape, n=1, device=dev)
-        self.critic_target.copy_from(self.critic)
-        for p in self.actor_target.parameters():
-            p.requires_grad_(False)
-        self.critic_opt = FusedAdam([self.critic.flat], cfg.lr_critic,
-                                    grads=[self.critic.flat_grad])
-        actor_params, actor_grads = self.actor.optim_params()
-        self.actor_opt = FusedAdam(actor_params, cfg.lr_actor, grads=actor_grads)
-        self._actor_tensors = [self.actor.trunk.flat, self.actor.head.weight,
-                               self.actor.head.bias]
-        self._actor_target_tensors = [self.actor_target.trunk.flat,
-                                      self.actor_target.head.weight,
-                                      self.actor_target.head.bias]
+        self.actor_target = frozen_copy(self.actor)
+        self.critic = Critic(*shape, n=1, device=dev)
+        self.critic_target = frozen_copy(self.critic)
+        self.critic_opt = make_adam(list(self.critic.parameters()), cfg.lr_critic)
+        self.actor_opt = make_adam(list(self.actor.parameters()), cfg.lr_actor)
         self._nets = {"actor": self.actor, "actor_target": self.actor_target,
                       "critic": self.critic, "critic_target": self.critic_target}
         self._optims = {"critic": self.critic_opt, "actor": self.actor_opt}
@@ -73,33 +65,31 @@ class DDPG(Agent):
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         obs, action, reward = batch["obs"], batch["action"], batch["reward"]
         next_obs, done = batch["next_obs"], batch["terminated"].to(torch.float32)
-        n_batch = obs.shape[0]
 
+        # 1. the Bellman target, from the target actor and critic
         with torch.no_grad():
             next_q = self.critic_target(next_obs, self.actor_target(next_obs))[0]
             target = reward + self.gamma * (1.0 - done) * next_q
 
-        q, acts = self.critic.forward_train(torch.cat([obs, action], dim=-1))
-        td = q[0, :, 0] - target
-        critic_loss = td.square().mean()
-        self.critic.backward(acts, (2.0 / n_batch * td)[None, :, None])
+        # 2. the critic regresses onto it
+        q = self.critic(obs, action)[0]
+        critic_loss = (q - target).square().mean()
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
         self.critic_opt.step()
 
-        feats, trunk_acts = self.actor.features(obs)
-        action_mu = self.actor.action_from(feats)
-        q_mu, acts = self.critic.forward_train(torch.cat([obs, action_mu.detach()], dim=-1))
-        grad_q = torch.full_like(q_mu, -1.0 / n_batch)  # d(-mean_B Q)/dQ
-        grad_action = self.critic.backward(acts, grad_q, weight_grads=False,
-                                           input_grad=True)[:, self.obs_dim:]
+        # 3. the actor maximises the updated critic's Q
+        actor_loss = -self.critic(obs, self.actor(obs))[0].mean()
         self.actor_opt.zero_grad()
-        torch.autograd.backward([action_mu], [grad_action],
-                                inputs=[self.actor.head.weight, self.actor.head.bias, feats])
-        self.actor.trunk_backward(feats, trunk_acts)
+        actor_loss.backward(inputs=list(self.actor.parameters()))  # not the critic's
         self.actor_opt.step()
 
-        self._polyak([self.critic_target.flat] + self._actor_target_tensors,
-                     [self.critic.flat] + self._actor_tensors, self.tau)
-        return self._record([critic_loss, -q_mu.mean(), q.mean()])
+        # 4. both targets trail their networks
+        with torch.no_grad():
+            torch._foreach_lerp_(
+                list(self.critic_target.parameters()) + list(self.actor_target.parameters()),
+                list(self.critic.parameters()) + list(self.actor.parameters()), self.tau)
+        return self._record([critic_loss, actor_loss, q.mean()])
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:

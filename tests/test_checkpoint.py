@@ -1,5 +1,5 @@
-"""Checkpoints: bit-identical resumption, weights-only loading, spec mismatch errors,
-atomic writes, latest / prune."""
+"""Checkpoints: bit-identical resumption with each backend, resumption across backends,
+weights-only loading, spec and layout mismatch errors, atomic writes, latest / prune."""
 
 import random
 
@@ -9,17 +9,24 @@ import torch
 
 import learner.checkpoint as ck
 from learner import make_agent
-from learner.checkpoint import (CheckpointError, checkpoint_path, latest_checkpoint,
-                                load_checkpoint, prune_checkpoints, save_checkpoint)
+from learner.checkpoint import (
+    CheckpointError,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+)
 from learner.replay import ReplayBuffer
 from protocol.config import load_config
 
 OBS, ACT = 6, 2
 
 
-def setup(algo: str, seed: int = 0, obs_dim: int = OBS, hidden: str = "[16, 16]"):
+def setup(algo: str, seed: int = 0, obs_dim: int = OBS, hidden: str = "[16, 16]",
+          backend: str = "autograd", more: tuple[str, ...] = ()):
     cfg = load_config(None, [f"learner.algo={algo}", f"sac.hidden={hidden}",
-                             f"ddpg.hidden={hidden}"])
+                             f"ddpg.hidden={hidden}", f"learner.backend={backend}", *more])
     torch.manual_seed(seed)
     agent = make_agent(cfg, obs_dim, ACT)
     buf = ReplayBuffer(64, obs_dim, ACT, seed=seed)
@@ -41,9 +48,10 @@ def train(agent, buf, steps):
     return out
 
 
+@pytest.mark.parametrize("backend", ["autograd", "compiled"])
 @pytest.mark.parametrize("algo", ["sac", "ddpg"])
-def test_round_trip_gives_bit_identical_next_updates(algo, tmp_path):
-    cfg, agent, buf = setup(algo)
+def test_round_trip_gives_bit_identical_next_updates(algo, backend, tmp_path):
+    cfg, agent, buf = setup(algo, backend=backend)
     train(agent, buf, 3)
     path = save_checkpoint(tmp_path / "c.pt", agent, buf, {"env_steps": 123}, cfg)
     random.random(), np.random.random()  # global generators are restored too
@@ -52,7 +60,7 @@ def test_round_trip_gives_bit_identical_next_updates(algo, tmp_path):
     want_act = agent.act(np.ones(OBS, np.float32), deterministic=False)
     py_after, np_after = random.random(), np.random.random()
 
-    _, fresh, fresh_buf = setup(algo, seed=99)
+    _, fresh, fresh_buf = setup(algo, seed=99, backend=backend)
     info = load_checkpoint(path, fresh, fresh_buf)
     assert info["counters"] == {"env_steps": 123} and info["replay_restored"]
     assert info["config_hash"] == cfg.hash() and info["config"]["learner"]["algo"] == algo
@@ -63,6 +71,52 @@ def test_round_trip_gives_bit_identical_next_updates(algo, tmp_path):
         assert torch.equal(v, want_params[k]), k
     assert np.array_equal(fresh.act(np.ones(OBS, np.float32), deterministic=False), want_act)
     assert (random.random(), np.random.random()) == (py_after, np_after)
+
+
+@pytest.mark.parametrize("algo", ["sac", "ddpg"])
+@pytest.mark.parametrize("first,second", [("autograd", "compiled"), ("compiled", "autograd")])
+def test_a_checkpoint_resumes_in_the_other_backend(algo, first, second, tmp_path):
+    """Same modules and Adam state: the run goes on as it would have in the first
+    backend (to float tolerance: the two compute the same update in different orders)."""
+    cfg, agent, buf = setup(algo, backend=first)
+    train(agent, buf, 3)  # the Adam state exists (compiled: created by the graph's first step)
+    path = save_checkpoint(tmp_path / "c.pt", agent, buf, {}, cfg)
+    want = train(agent, buf, 3)
+    _, other, other_buf = setup(algo, seed=5, backend=second)
+    load_checkpoint(path, other, other_buf)
+    assert other.backend == second and other.updates == 3
+    got = train(other, other_buf, 3)
+    for a, b in zip(want, got):
+        for key in a:
+            assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), key
+    for p_a, p_b in zip(agent.actor.parameters(), other.actor.parameters()):
+        assert torch.allclose(p_a, p_b, atol=1e-5)
+
+
+def test_a_resumed_run_takes_its_learning_rates_from_its_config(tmp_path):
+    cfg, agent, buf = setup("sac")
+    train(agent, buf, 2)
+    path = save_checkpoint(tmp_path / "c.pt", agent, buf, {}, cfg)
+    _, slower, _ = setup("sac", backend="compiled", more=("sac.lr_actor=3e-5",))
+    load_checkpoint(path, slower)
+    assert slower.actor_opt.param_groups[0]["lr"] == 3e-5
+    assert slower.critic_opt.param_groups[0]["lr"] == cfg.sac.lr_critic
+
+
+def test_a_checkpoint_of_the_hand_written_layout_is_a_clear_error(tmp_path):
+    """Checkpoints written before learner.backend existed hold flat stacked parameters
+    and no layout in their spec."""
+    cfg, agent, buf = setup("sac")
+    path = save_checkpoint(tmp_path / "c.pt", agent, buf, {}, cfg)
+    state = torch.load(path, weights_only=True)
+    for key in ("layout", "backend"):
+        del state["spec"][key]
+    torch.save(state, path)
+    with pytest.raises(CheckpointError, match=r"parameter layout mismatch: the checkpoint "
+                       r"holds flat stacked parameters and FusedAdam moments \(learner.backend"
+                       r" = handwritten\); this learner \(learner.backend = autograd\) holds "
+                       r"nn.Linear parameters"):
+        load_checkpoint(path, agent)
 
 
 def test_file_loads_with_weights_only_and_without_replay(tmp_path):

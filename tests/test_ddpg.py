@@ -1,16 +1,24 @@
-"""DDPG: losses and updates against an independent autograd reference, targets, noise."""
+"""DDPG, both backends: losses and updates against an independent autograd reference,
+the compiled update against the autograd one, targets, noise."""
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
-from learner.ddpg import DDPG
 from learner_reference import hand_batch, make_critic_constant, mlp_leaves, ref_mlp
+
+from learner.compiled import CompiledDDPG
+from learner.ddpg import DDPG
 from protocol.config import DDPGSection
 from protocol.policy import ActionNoise
 
 OBS, ACT, B = 5, 2, 8
+BACKENDS = {"autograd": DDPG, "compiled": CompiledDDPG}
+
+
+@pytest.fixture(params=list(BACKENDS))
+def backend(request) -> type[DDPG]:
+    return BACKENDS[request.param]
 
 
 def make_batch(seed: int) -> dict[str, torch.Tensor]:
@@ -32,8 +40,8 @@ class RefDDPG:
                      agent.actor.head.bias.detach().clone().requires_grad_()]
         self.trunk_t = mlp_leaves(agent.actor_target.trunk, requires_grad=False)
         self.head_t = [t.detach().clone() for t in self.head]
-        self.q = mlp_leaves(agent.critic)
-        self.q_t = mlp_leaves(agent.critic_target, requires_grad=False)
+        self.q = mlp_leaves(agent.critic.qs[0])
+        self.q_t = mlp_leaves(agent.critic_target.qs[0], requires_grad=False)
         self.opt_a = torch.optim.Adam([t for wb in self.trunk for t in wb] + self.head,
                                       lr=cfg.lr_actor)
         self.opt_q = torch.optim.Adam([t for wb in self.q for t in wb], lr=cfg.lr_critic)
@@ -71,11 +79,11 @@ def cfg(**kw) -> DDPGSection:
     return DDPGSection(**{**dict(hidden=[12, 12], lr_actor=3e-3, lr_critic=3e-3, tau=0.1), **kw})
 
 
-def test_critic_loss_by_hand():
+def test_critic_loss_by_hand(backend):
     """Zero critic weights and output bias 1 make Q = 1 everywhere; gamma 0.5,
     r = (1, 2), terminated = (no, yes): y = (1.5, 2),
     L_Q = ((1 - 1.5)^2 + (1 - 2)^2) / 2 = 0.625 and L_mu = -mean Q = -1."""
-    agent = DDPG(OBS, ACT, cfg(gamma=0.5, lr_actor=0.0, lr_critic=0.0))
+    agent = backend(OBS, ACT, cfg(gamma=0.5, lr_actor=0.0, lr_critic=0.0))
     make_critic_constant(agent, [1.0])
     agent.update(hand_batch(OBS, ACT))
     m = agent.metrics()
@@ -83,10 +91,10 @@ def test_critic_loss_by_hand():
     assert (m["actor_loss"], m["q_mean"]) == (pytest.approx(-1.0), pytest.approx(1.0))
 
 
-def test_losses_on_a_tiny_batch_match_the_reference():
+def test_losses_on_a_tiny_batch_match_the_reference(backend):
     c = cfg(lr_actor=0.0, lr_critic=0.0)
     torch.manual_seed(0)
-    agent = DDPG(OBS, ACT, c)
+    agent = backend(OBS, ACT, c)
     ref = RefDDPG(agent, c)
     batch = make_batch(1)
     agent.update(batch)
@@ -96,17 +104,17 @@ def test_losses_on_a_tiny_batch_match_the_reference():
 
 
 @pytest.mark.parametrize("activation", ["relu", "tanh"])
-def test_updates_match_the_reference_step_for_step(activation):
+def test_updates_match_the_reference_step_for_step(backend, activation):
     c = cfg(activation=activation)
     torch.manual_seed(1)
-    agent = DDPG(OBS, ACT, c)
+    agent = backend(OBS, ACT, c)
     ref = RefDDPG(agent, c)
     for step in range(4):
         batch = make_batch(10 + step)
         agent.update(batch)
         ref.update(batch)
-    pairs = list(zip(mlp_leaves(agent.critic), ref.q))
-    pairs += list(zip(mlp_leaves(agent.critic_target), ref.q_t))
+    pairs = list(zip(mlp_leaves(agent.critic.qs[0]), ref.q))
+    pairs += list(zip(mlp_leaves(agent.critic_target.qs[0]), ref.q_t))
     pairs += list(zip(mlp_leaves(agent.actor.trunk), ref.trunk))
     pairs += list(zip(mlp_leaves(agent.actor_target.trunk), ref.trunk_t))
     for (w, b), (rw, rb) in pairs:
@@ -114,15 +122,37 @@ def test_updates_match_the_reference_step_for_step(activation):
     assert torch.allclose(agent.actor_target.head.weight, ref.head_t[0], atol=2e-5)
 
 
-def test_both_targets_are_polyak_averaged():
-    agent = DDPG(OBS, ACT, cfg(tau=0.5))
-    critic_before = agent.critic_target.flat.clone()
-    actor_before = agent.actor_target.trunk.flat.clone()
+def test_both_targets_are_polyak_averaged(backend):
+    agent = backend(OBS, ACT, cfg(tau=0.5))
+    pairs = [(agent.critic_target, agent.critic), (agent.actor_target, agent.actor)]
+    before = [[p.clone() for p in target.parameters()] for target, _ in pairs]
     agent.update(make_batch(2))
-    assert torch.allclose(agent.critic_target.flat,
-                          0.5 * critic_before + 0.5 * agent.critic.flat, atol=1e-7)
-    assert torch.allclose(agent.actor_target.trunk.flat,
-                          0.5 * actor_before + 0.5 * agent.actor.trunk.flat, atol=1e-7)
+    for (target, online), old in zip(pairs, before):
+        for t, o, p in zip(target.parameters(), old, online.parameters()):
+            assert not torch.equal(p, o)
+            assert torch.allclose(t, 0.5 * o + 0.5 * p, atol=1e-7)
+
+
+def test_compiled_and_autograd_agree_step_for_step():
+    runs = []
+    for cls in (DDPG, CompiledDDPG):
+        torch.manual_seed(4)
+        agent = cls(OBS, ACT, cfg())
+        metrics = [(agent.update(make_batch(30 + i)), agent.metrics())[1] for i in range(5)]
+        runs.append((agent, metrics))
+    (eager, m_eager), (comp, m_comp) = runs
+    for a, b in zip(m_eager, m_comp):
+        for key in a:
+            assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), key
+    for name in ("actor", "actor_target", "critic", "critic_target"):
+        for p_e, p_c in zip(getattr(eager, name).parameters(), getattr(comp, name).parameters()):
+            assert torch.allclose(p_c, p_e, atol=1e-5), name
+    for name, opt in eager._optims.items():
+        for p_e, p_c in zip(opt.param_groups[0]["params"],
+                            comp._optims[name].param_groups[0]["params"]):
+            for key in ("step", "exp_avg", "exp_avg_sq"):
+                assert torch.allclose(comp._optims[name].state[p_c][key],
+                                      opt.state[p_e][key], rtol=1e-4, atol=1e-8), (name, key)
 
 
 def test_act_noise_and_export():

@@ -136,7 +136,7 @@ def restore(cfg, path: Path) -> dict:
     optim = agent.state_dict()["optims"]["critic"]
     return {"updates": agent.updates, "buffer_size": len(buffer),
             "received": int(state["counters"]["actor.0.received"]),
-            "adam_steps": int(torch.stack(optim["steps"]).max()),
+            "adam_steps": int(max(s["step"] for s in optim["state"].values())),
             "policy": agent.export_policy().to_arrays()[0]}
 
 

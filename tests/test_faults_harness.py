@@ -29,9 +29,10 @@ FAST = ["learner.warmup_steps=128", "learner.batch_size=32", "learner.broadcast_
         "learner.utd_ratio=0.25", "learner.max_behind=50", "learner.replay_capacity=8192",
         "learner.checkpoint_every_s=1.0", "sac.hidden=[32, 32]", "actors.batch_size=16",
         "actors.max_delay_s=0.1", "actors.max_in_flight=256", "env.world=env1",
-        "env.max_episode_steps=200", "recorder.enabled=false"]
-"""Small networks, early updates, frequent weights and checkpoints: a 2-core machine
-sees every phase of a run within seconds."""
+        "env.max_episode_steps=200", "recorder.enabled=false", "learner.backend=autograd"]
+"""Small networks, early updates, frequent weights and checkpoints, no first-update
+compile (tens of seconds when cold): a 2-core machine sees every phase of a run within
+seconds."""
 
 
 def fast_config(run: str, connect: list[str], *extra: str, mode: str = "client") -> RunConfig:

@@ -41,6 +41,7 @@ def config(endpoint: str) -> RunConfig:
     cfg.learner.warmup_steps, cfg.learner.broadcast_every = 64, 10
     cfg.learner.replay_capacity, cfg.learner.batch_size = 4096, 32
     cfg.sac.hidden = [32, 32]
+    cfg.learner.backend = "autograd"  # no first-update compile (tens of seconds when cold)
     return cfg
 
 

@@ -21,7 +21,7 @@ FOXGLOVE = ROOT / "tests" / "data" / "foxglove"
 STEPS = 2000
 FAST = ["learner.warmup_steps=256", "learner.broadcast_every=25", "learner.utd_ratio=0.25",
         "actors.batch_size=32", "sac.hidden=[64, 64]", "env.max_episode_steps=200",
-        "recorder.viz_hz=0"]
+        "recorder.viz_hz=0", "learner.backend=autograd"]  # no first-update compile
 
 
 @pytest.fixture(scope="module")

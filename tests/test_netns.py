@@ -31,7 +31,7 @@ SETTINGS = ["learner.warmup_steps=128", "learner.batch_size=32", "learner.broadc
             "learner.utd_ratio=0.25", "learner.max_behind=100", "sac.hidden=[32, 32]",
             "actors.batch_size=16", "actors.max_delay_s=0.1", "actors.max_in_flight=512",
             "env.world=env1", "env.max_episode_steps=200", "zenoh.mode=client",
-            "run.name=netns"]
+            "run.name=netns", "learner.backend=autograd"]  # no first-update compile
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:

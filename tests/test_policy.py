@@ -39,8 +39,7 @@ def test_sac_numpy_policy_matches_the_torch_actor(sac):
     # stochastic: tanh(mean + std * eps) with the policy's own noise draws
     eps = np.random.default_rng(7).standard_normal((32, ACT), dtype=np.float32)
     with torch.no_grad():
-        feats = sac.actor.trunk.forward_train(torch.from_numpy(obs))[0][0]
-        mean, log_std = sac.actor.gaussian(feats)
+        mean, log_std = sac.actor.gaussian(torch.from_numpy(obs))
     expected = np.tanh(mean.numpy() + np.exp(log_std.numpy()) * eps)
     got = policy.act(obs, deterministic=False, rng=np.random.default_rng(7))
     assert np.allclose(got, expected, atol=1e-5)

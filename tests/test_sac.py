@@ -1,22 +1,29 @@
-"""SAC: hand-written gradients against autograd, losses and full updates against an
-independent autograd + torch.optim reference, Polyak, alpha, squashed log-prob."""
+"""SAC, both backends: losses and full updates against an independent autograd +
+torch.optim reference, the compiled update against the autograd one step for step,
+Polyak, alpha, squashed log-prob, backend selection."""
 
 import math
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
 import pytest
 import torch
+import torch._dynamo
 import torch.nn.functional as F
+from learner_reference import hand_batch, make_critic_constant, mlp_leaves, ref_mlp
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
-from learner.networks import EnsembleCritic, SquashedGaussianActor
-from learner.optim import FusedAdam
+from learner import make_agent
+from learner.compiled import CompiledSAC
+from learner.networks import SquashedGaussianActor
 from learner.sac import SAC
-from learner_reference import hand_batch, make_critic_constant, mlp_leaves, ref_mlp
-from protocol.config import SACSection
+from protocol.config import ConfigError, SACSection, load_config
 
 OBS, ACT, B = 5, 2, 8
+BACKENDS = {"autograd": SAC, "compiled": CompiledSAC}
 
 
 def make_batch(seed: int = 0, n: int = B) -> dict[str, torch.Tensor]:
@@ -28,6 +35,11 @@ def make_batch(seed: int = 0, n: int = B) -> dict[str, torch.Tensor]:
             "terminated": torch.tensor([True, False] * (n // 2))}
 
 
+@pytest.fixture(params=list(BACKENDS))
+def backend(request) -> type[SAC]:
+    return BACKENDS[request.param]
+
+
 # -- an independent reference: plain tensors, autograd, torch.distributions -------------
 
 class RefSAC:
@@ -35,12 +47,11 @@ class RefSAC:
 
     def __init__(self, agent: SAC, cfg: SACSection):
         self.cfg, self.act = cfg, cfg.activation
-        self.trunk = mlp_leaves(agent.actor.trunk, 0)
+        self.trunk = mlp_leaves(agent.actor.trunk)
         self.head = (agent.actor.head.weight.detach().clone().requires_grad_(),
                      agent.actor.head.bias.detach().clone().requires_grad_())
-        self.q = [mlp_leaves(agent.critic, k) for k in range(2)]
-        self.q_target = [mlp_leaves(agent.critic_target, k, requires_grad=False)
-                         for k in range(2)]
+        self.q = [mlp_leaves(q) for q in agent.critic.qs]
+        self.q_target = [mlp_leaves(q, requires_grad=False) for q in agent.critic_target.qs]
         self.log_alpha = torch.tensor(math.log(cfg.alpha), requires_grad=True)
         flat = lambda layers: [t for wb in layers for t in wb]  # noqa: E731
         self.actor_params = flat(self.trunk) + list(self.head)
@@ -102,72 +113,21 @@ def small_cfg(**kw) -> SACSection:
     return SACSection(**{**base, **kw})
 
 
-# -- the hand-written backward passes ---------------------------------------------------
-
-@pytest.mark.parametrize("activation", ["relu", "elu", "tanh"])
-def test_critic_backward_matches_autograd(activation):
-    torch.manual_seed(0)
-    critic = EnsembleCritic(OBS, ACT, [7, 6], activation, n=2)
-    x = torch.randn(B, OBS + ACT)
-    upstream = torch.randn(2, B)
-    q, acts = critic.forward_train(x)
-    dx = critic.backward(acts, upstream[..., None], weight_grads=True, input_grad=True)
-
-    xr = x.clone().requires_grad_()
-    total = 0.0
-    for k in range(2):
-        layers = mlp_leaves(critic, k)
-        qk = ref_mlp(layers, xr, activation, False)[:, 0]
-        assert torch.allclose(qk, q[k, :, 0], atol=1e-6)
-        total = total + (qk * upstream[k]).sum()
-        grads = torch.autograd.grad((qk * upstream[k]).sum(), [t for wb in layers for t in wb],
-                                    retain_graph=True)
-        for i, (gw, gb) in enumerate(zip(grads[::2], grads[1::2])):
-            assert torch.allclose(critic.weight_grads[i][k], gw, atol=1e-6)
-            assert torch.allclose(critic.bias_grads[i][k, 0], gb, atol=1e-6)
-    (dx_ref,) = torch.autograd.grad(total, xr)
-    assert torch.allclose(dx, dx_ref, atol=1e-6)
+def assert_close_params(got, want, atol):
+    for (name, g), w in zip(got, want):
+        assert torch.allclose(g, w, atol=atol), name
 
 
-def test_min_q_input_gradient_touches_only_the_minimum_member():
-    torch.manual_seed(1)
-    critic = EnsembleCritic(OBS, ACT, [9, 9], "relu", n=2)
-    x = torch.randn(B, OBS + ACT, requires_grad=True)
-    q, acts = critic.forward_train(x.detach())
-    min_q, argmin = q[..., 0].min(0)
-    dx = critic.input_grad_selected(acts, torch.full((B, 1), 1.0), argmin)
-    ref = torch.stack([ref_mlp(mlp_leaves(critic, k), x, "relu", False)[:, 0] for k in range(2)])
-    (dx_ref,) = torch.autograd.grad(ref.min(0).values.sum(), x)
-    assert torch.allclose(dx, dx_ref, atol=1e-6)
-    assert torch.equal(critic.flat_grad, torch.zeros_like(critic.flat_grad))  # untouched
-
-
-def test_actor_trunk_backward_matches_autograd():
-    torch.manual_seed(2)
-    actor = SquashedGaussianActor(OBS, ACT, [8, 8], "elu")
-    obs = torch.randn(B, OBS)
-    feats, acts = actor.features(obs)
-    mean, log_std = actor.gaussian(feats)
-    (mean.sum() + (2 * log_std).sum()).backward()
-    actor.trunk_backward(feats, acts)
-    layers = mlp_leaves(actor.trunk, 0)
-    w, b = actor.head.weight.detach(), actor.head.bias.detach()
-    out = ref_mlp(layers, obs, "elu", True) @ w.t() + b
-    loss = out[:, :ACT].sum() + (2 * out[:, ACT:].clamp(-20, 2)).sum()
-    grads = torch.autograd.grad(loss, [t for wb in layers for t in wb])
-    mine = [g for pair in zip(actor.trunk.weight_grads, actor.trunk.bias_grads) for g in pair]
-    for g_mine, g_ref in zip(mine, grads):
-        assert torch.allclose(g_mine[0].reshape(g_ref.shape), g_ref, atol=1e-5)
-
+# -- the networks -----------------------------------------------------------------------
 
 def test_squashed_log_prob_matches_torch_distributions():
     torch.manual_seed(3)
     actor = SquashedGaussianActor(OBS, ACT, [8], "relu")
     obs = torch.randn(64, OBS) * 3
-    feats, _ = actor.features(obs)
     torch.manual_seed(4)
-    action, logp = actor.sample_from(feats)
-    mean, log_std = actor.gaussian(feats)
+    with torch.no_grad():
+        action, logp = actor(obs)
+        mean, log_std = actor.gaussian(obs)
     torch.manual_seed(4)
     u = mean + log_std.exp() * torch.randn_like(mean)
     t = TanhTransform(cache_size=1)  # caches u, so saturated actions stay exact
@@ -178,34 +138,16 @@ def test_squashed_log_prob_matches_torch_distributions():
     assert action.abs().max() <= 1.0  # float32 tanh saturates to exactly 1 for |u| > ~9
 
 
-def test_fused_adam_is_torch_adam():
-    torch.manual_seed(5)
-    p1 = [torch.randn(4, 3), torch.randn(3)]
-    p2 = [t.clone().requires_grad_() for t in p1]
-    mine = FusedAdam(p1, lr=1e-2)
-    ref = torch.optim.Adam(p2, lr=1e-2)
-    for _ in range(5):
-        grads = [torch.randn_like(t) for t in p1]
-        for t, g in zip(p1, grads):
-            t.grad = g.clone()
-        for t, g in zip(p2, grads):
-            t.grad = g.clone()
-        mine.step()
-        ref.step()
-    for a, b in zip(p1, p2):
-        assert torch.allclose(a, b, atol=1e-7)
+# -- losses, updates, targets, alpha (each backend) -------------------------------------
 
-
-# -- losses, updates, targets, alpha ----------------------------------------------------
-
-def test_critic_loss_by_hand():
+def test_critic_loss_by_hand(backend):
     """Zero critic weights and output biases 1 and 3 make Q_1 = 1, Q_2 = 3 everywhere;
     with alpha ~ 0, gamma 0.5, r = (1, 2), terminated = (no, yes):
     y = r + 0.5 (1 - d) min(1, 3) = (1.5, 2);
     L_Q = 0.5 [((1-1.5)^2 + (1-2)^2) / 2 + ((3-1.5)^2 + (3-2)^2) / 2] = 1.125;
     dQ/da = 0, so L_pi = alpha mean log pi - 1 = -1."""
-    agent = SAC(OBS, ACT, small_cfg(gamma=0.5, autotune_alpha=False, alpha=1e-12,
-                                    lr_critic=0.0, lr_actor=0.0))
+    agent = backend(OBS, ACT, small_cfg(gamma=0.5, autotune_alpha=False, alpha=1e-12,
+                                        lr_critic=0.0, lr_actor=0.0))
     make_critic_constant(agent, [1.0, 3.0])
     agent.update(hand_batch(OBS, ACT))
     m = agent.metrics()
@@ -214,12 +156,12 @@ def test_critic_loss_by_hand():
     assert m["actor_loss"] == pytest.approx(-1.0, abs=1e-6)
 
 
-def test_losses_on_a_tiny_batch_match_the_reference():
+def test_losses_on_a_tiny_batch_match_the_reference(backend):
     """lr = 0 keeps every network fixed, so each reported loss is the loss of the
     initial networks, computed independently by RefSAC with the same noise draws."""
     cfg = small_cfg(lr_actor=0.0, lr_critic=0.0, lr_alpha=0.0)
     torch.manual_seed(6)
-    agent = SAC(OBS, ACT, cfg)
+    agent = backend(OBS, ACT, cfg)
     ref = RefSAC(agent, cfg)
     batch = make_batch(1)
     torch.manual_seed(7)
@@ -234,10 +176,10 @@ def test_losses_on_a_tiny_batch_match_the_reference():
                                               rel=1e-5)
 
 
-def test_updates_match_the_reference_step_for_step():
+def test_updates_match_the_reference_step_for_step(backend):
     cfg = small_cfg()
     torch.manual_seed(8)
-    agent = SAC(OBS, ACT, cfg)
+    agent = backend(OBS, ACT, cfg)
     ref = RefSAC(agent, cfg)
     for step in range(4):
         batch = make_batch(10 + step)
@@ -246,43 +188,74 @@ def test_updates_match_the_reference_step_for_step():
         torch.manual_seed(100 + step)
         ref.update(batch)
     for k in range(2):
-        for (w, b), (rw, rb) in zip(zip(agent.critic.weights, agent.critic.biases), ref.q[k]):
-            assert torch.allclose(w[k], rw, atol=2e-5) and torch.allclose(b[k, 0], rb, atol=2e-5)
-        for (w, b), (rw, rb) in zip(zip(agent.critic_target.weights, agent.critic_target.biases),
-                                    ref.q_target[k]):
-            assert torch.allclose(w[k], rw, atol=2e-5) and torch.allclose(b[k, 0], rb, atol=2e-5)
-    for (w, b), (rw, rb) in zip(zip(agent.actor.trunk.weights, agent.actor.trunk.biases),
-                                ref.trunk):
-        assert torch.allclose(w[0], rw, atol=2e-5) and torch.allclose(b[0, 0], rb, atol=2e-5)
+        for net, want in ((agent.critic, ref.q[k]), (agent.critic_target, ref.q_target[k])):
+            for (w, b), (rw, rb) in zip(mlp_leaves(net.qs[k]), want):
+                assert torch.allclose(w, rw, atol=2e-5) and torch.allclose(b, rb, atol=2e-5)
+    for (w, b), (rw, rb) in zip(mlp_leaves(agent.actor.trunk), ref.trunk):
+        assert torch.allclose(w, rw, atol=2e-5) and torch.allclose(b, rb, atol=2e-5)
     assert torch.allclose(agent.actor.head.weight, ref.head[0], atol=2e-5)
     assert agent.alpha == pytest.approx(ref.log_alpha.exp().item(), rel=1e-5)
     assert agent.updates == 4
 
 
-def test_target_critic_is_polyak_averaged():
-    cfg = small_cfg(tau=0.25)
-    agent = SAC(OBS, ACT, cfg)
-    assert torch.equal(agent.critic_target.flat, agent.critic.flat)
-    before = agent.critic_target.flat.clone()
+@pytest.mark.parametrize("autotune,activation", [(True, "relu"), (False, "elu")])
+def test_compiled_and_autograd_agree_step_for_step(autotune, activation):
+    """From the same initial networks and random draws, every parameter, target, Adam
+    moment and metric of the compiled update matches the autograd one."""
+    cfg = small_cfg(autotune_alpha=autotune, activation=activation)
+    agents = []
+    for cls in (SAC, CompiledSAC):
+        torch.manual_seed(11)
+        agent = cls(OBS, ACT, cfg)
+        metrics = []
+        for step in range(5):
+            agent.update(make_batch(20 + step))
+            metrics.append(agent.metrics())
+        agents.append((agent, metrics, torch.get_rng_state()))
+    (eager, m_eager, rng_eager), (comp, m_comp, rng_comp) = agents
+    assert torch.equal(rng_eager, rng_comp)  # the same draws, in the same number
+    for a, b in zip(m_eager, m_comp):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-5), key
+    for name in ("actor", "critic", "critic_target"):
+        assert_close_params(getattr(comp, name).named_parameters(),
+                            [p for p in getattr(eager, name).parameters()], atol=1e-5)
+    for name, opt in eager._optims.items():
+        for p_e, p_c in zip(opt.param_groups[0]["params"],
+                            comp._optims[name].param_groups[0]["params"]):
+            s_e, s_c = opt.state[p_e], comp._optims[name].state[p_c]
+            assert s_c["step"].item() == s_e["step"].item() == 5
+            for key in ("exp_avg", "exp_avg_sq"):
+                assert torch.allclose(s_c[key], s_e[key], rtol=1e-4, atol=1e-8), (name, key)
+    assert comp.alpha == pytest.approx(eager.alpha, rel=1e-6)
+    assert comp.updates == eager.updates == 5
+
+
+def test_target_critic_is_polyak_averaged(backend):
+    agent = backend(OBS, ACT, small_cfg(tau=0.25))
+    before = [p.clone() for p in agent.critic_target.parameters()]
+    assert all(torch.equal(t, p) for t, p in zip(before, agent.critic.parameters()))
     agent.update(make_batch(2))
-    online = agent.critic.flat
-    assert not torch.equal(online, before)
-    assert torch.allclose(agent.critic_target.flat, 0.75 * before + 0.25 * online, atol=1e-7)
+    for old, new, online in zip(before, agent.critic_target.parameters(),
+                                agent.critic.parameters()):
+        assert not torch.equal(online, old)
+        assert torch.allclose(new, 0.75 * old + 0.25 * online, atol=1e-7)
 
 
 @pytest.mark.parametrize("target_entropy,direction", [(-50.0, -1), (50.0, +1)])
-def test_alpha_moves_toward_the_target_entropy(target_entropy, direction):
+def test_alpha_moves_toward_the_target_entropy(backend, target_entropy, direction):
     """Entropy above the target lowers alpha; below it raises alpha."""
     torch.manual_seed(9)
-    agent = SAC(OBS, ACT, small_cfg(target_entropy=target_entropy, lr_alpha=1e-2))
+    agent = backend(OBS, ACT, small_cfg(target_entropy=target_entropy, lr_alpha=1e-2))
     start = agent.alpha
     for i in range(5):
         agent.update(make_batch(i))
     assert (agent.alpha - start) * direction > 0
 
 
-def test_fixed_alpha_stays_fixed():
-    agent = SAC(OBS, ACT, small_cfg(autotune_alpha=False, alpha=0.05))
+def test_fixed_alpha_stays_fixed(backend):
+    agent = backend(OBS, ACT, small_cfg(autotune_alpha=False, alpha=0.05))
     for i in range(3):
         agent.update(make_batch(i))
     m = agent.metrics()
@@ -290,8 +263,8 @@ def test_fixed_alpha_stays_fixed():
     assert m["alpha_loss"] == 0.0
 
 
-def test_metrics_are_means_since_the_last_call_and_update_does_not_sync():
-    agent = SAC(OBS, ACT, small_cfg())
+def test_metrics_are_means_since_the_last_call_and_update_does_not_sync(backend):
+    agent = backend(OBS, ACT, small_cfg())
     assert agent.metrics() == {}
     steps = [agent.update(make_batch(i)) for i in range(3)]
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for s in steps for v in s.values())
@@ -300,6 +273,66 @@ def test_metrics_are_means_since_the_last_call_and_update_does_not_sync():
     assert m["critic_loss"] == pytest.approx(np.mean([s["critic_loss"].item() for s in steps]),
                                              rel=1e-5)
     assert agent.metrics() == {}
+
+
+# -- the compiled backend ---------------------------------------------------------------
+
+def test_the_compiled_update_is_one_graph_and_reused_by_a_new_agent():
+    torch._dynamo.reset()
+    counters = torch._dynamo.utils.counters
+    counters.clear()
+    first = CompiledSAC(OBS, ACT, small_cfg())
+    first.update(make_batch(0))
+    assert counters["stats"]["unique_graphs"] == 1 and not counters["graph_break"]
+    assert first.compile_s > 0
+    # another agent of the same shapes, other hyperparameters: the same graph
+    CompiledSAC(OBS, ACT, small_cfg(gamma=0.5, tau=0.3, lr_actor=0.0)).update(make_batch(1))
+    assert counters["stats"]["unique_graphs"] == 1
+
+
+def test_without_a_cxx_compiler_it_warns_and_falls_back_to_autograd(tmp_path):
+    """A process whose C++ compiler is missing (and whose inductor cache is empty)."""
+    script = (
+        "import torch, warnings\n"
+        "from learner.compiled import CompiledSAC\n"
+        "from protocol.config import SACSection\n"
+        "agent = CompiledSAC(5, 2, SACSection(hidden=[8, 8]))\n"
+        "batch = dict(obs=torch.randn(4, 5), action=torch.zeros(4, 2), reward=torch.ones(4),\n"
+        "             next_obs=torch.randn(4, 5), terminated=torch.zeros(4, dtype=torch.bool))\n"
+        "agent.update(batch)\n"
+        "with warnings.catch_warnings():\n"
+        "    warnings.simplefilter('error')\n"
+        "    agent.update(batch)  # no second attempt, no second warning\n"
+        "print('updates', agent.updates, sorted(agent.metrics()))\n"
+        "print('adam steps', {int(s['step']) for o in agent._optims.values()\n"
+        "                     for s in o.state.values()})\n")
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-g++"),
+           "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr
+    assert "torch.compile failed (InvalidCxxCompiler" in out.stderr
+    assert "using the autograd update" in out.stderr
+    assert f"updates 2 {sorted(SAC.metric_names)}" in out.stdout
+    assert "adam steps {2}" in out.stdout
+
+
+# -- selection, acting, device ----------------------------------------------------------
+
+@pytest.mark.parametrize("algo,backend,cls", [
+    ("sac", "autograd", "SAC"), ("sac", "compiled", "CompiledSAC"),
+    ("ddpg", "autograd", "DDPG"), ("ddpg", "compiled", "CompiledDDPG")])
+def test_learner_backend_selects_the_update(algo, backend, cls):
+    cfg = load_config(None, [f"learner.algo={algo}", f"learner.backend={backend}"])
+    agent = make_agent(cfg, OBS, ACT)
+    assert type(agent).__name__ == cls and agent.backend == backend and agent.algo == algo
+    assert agent.spec()["backend"] == backend
+
+
+def test_the_default_backend_is_compiled_and_others_are_rejected():
+    assert load_config(None, []).learner.backend == "compiled"
+    with pytest.raises(ConfigError, match="learner.backend"):
+        load_config(None, ["learner.backend=jax"])
 
 
 def test_act_shapes_ranges_and_bad_obs():

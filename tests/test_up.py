@@ -21,7 +21,8 @@ from protocol.session import free_tcp_endpoint, open_session
 # several versions within a couple of thousand steps on a 2-core machine.
 FAST = ["learner.warmup_steps=256", "learner.broadcast_every=25", "learner.utd_ratio=0.25",
         "learner.max_behind=50", "actors.max_in_flight=256",
-        "actors.batch_size=32", "sac.hidden=[64, 64]", "env.max_episode_steps=200"]
+        "actors.batch_size=32", "sac.hidden=[64, 64]", "env.max_episode_steps=200",
+        "learner.backend=autograd"]  # no first-update compile (tens of seconds when cold)
 
 
 def zenav_up(tmp_path: Path, *extra: str, steps: int = 2000, timeout: float = 240):
