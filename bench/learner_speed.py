@@ -4,7 +4,7 @@ Every learner gets the same network sizes (256x256 and 512x512x512), batch 128,
 observation / action sizes 14 / 2 (the paper's MDP), the same torch thread count and a
 replay buffer filled with the same random transitions; a step is one minibatch sample
 plus one gradient update, for all of them. zenav runs each ``learner.backend``
-(compiled, autograd, handwritten). After a warm-up (the compiled backend's first update
+(compiled, autograd). After a warm-up (the compiled backend's first update
 compiles its graph: ``compile_s_<size>``, by default into an empty inductor cache, so it
 is a first run's compile) they take turns in short chunks of updates (0.1-0.2 s), the
 order rotating every round, so load from other work on a shared machine hits all alike;
@@ -36,7 +36,7 @@ from protocol.config import LearnerSection, SACSection, load_config
 from protocol.policy import ExportedPolicy
 
 OBS_DIM, ACT_DIM, BATCH, FILL = 14, 2, 128, 20_000
-BACKENDS = ("compiled", "autograd", "handwritten")
+BACKENDS = ("compiled", "autograd")
 SIZES = {"256": [256, 256], "512": [512, 512, 512]}
 CHUNK = {"256": 25, "512": 6}  # updates per timed chunk: 0.1-0.2 s each
 
@@ -185,10 +185,9 @@ def main() -> None:
             out[f"sac_{size}_{name}_updates_per_s"] = round(rate, 1)
         for name in backends:
             out[f"ratio_{name}_vs_sb3_{size}"] = round(rates[name] / rates["sb3"], 3)
-        for a, b in (("compiled", "handwritten"), ("compiled", "autograd"),
-                     ("handwritten", "autograd")):
-            if a in rates and b in rates:
-                out[f"ratio_{a}_vs_{b}_{size}"] = round(rates[a] / rates[b], 3)
+        if "compiled" in rates and "autograd" in rates:
+            out[f"ratio_compiled_vs_autograd_{size}"] = round(
+                rates["compiled"] / rates["autograd"], 3)
         if compile_s is not None:
             out[f"compile_s_{size}"] = round(compile_s, 1)
     out.update({k: round(v) for k, v in replay_rates(rng).items()})

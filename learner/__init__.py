@@ -20,11 +20,9 @@ def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | None = 
     ``cfg.learner.device``)."""
     from learner.compiled import CompiledDDPG, CompiledSAC
     from learner.ddpg import DDPG
-    from learner.handwritten import HandwrittenSAC
     from learner.sac import SAC
 
     classes = {("sac", "autograd"): SAC, ("sac", "compiled"): CompiledSAC,
-               ("sac", "handwritten"): HandwrittenSAC,
                ("ddpg", "autograd"): DDPG, ("ddpg", "compiled"): CompiledDDPG}
     algo, backend = cfg.learner.algo, cfg.learner.backend
     if (algo, backend) not in classes:

@@ -174,12 +174,6 @@ class Agent(ABC):
         t = torch.from_numpy(x[None] if single else x).to(self.device)
         return t, single
 
-    @staticmethod
-    @torch.no_grad()
-    def _polyak(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
-        """``target <- (1 - tau) target + tau online`` for all tensors in one foreach op."""
-        torch._foreach_lerp_(target, online, tau)
-
 
 ADAM_BETAS, ADAM_EPS = (0.9, 0.999), 1e-8  # Kingma & Ba, torch's defaults
 

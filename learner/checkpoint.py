@@ -214,13 +214,15 @@ def _check_spec(path: Path, theirs: dict[str, Any], mine: dict[str, Any]) -> Non
     if diff:
         detail = ", ".join(f"{k}: checkpoint {a!r} vs learner {b!r}" for k, (a, b) in diff.items())
         raise CheckpointError(f"{path}: network mismatch: {detail}")
-    # checkpoints from before learner.backend existed hold the hand-written layout
+    # checkpoints from before learner.backend existed hold the layout of the hand-written
+    # backward pass (since removed) and say nothing about it
     layout = theirs.get("layout", "stacked")
     if layout != mine["layout"]:
         raise CheckpointError(
             f"{path}: parameter layout mismatch: the checkpoint holds {_LAYOUTS[layout]} "
             f"(learner.backend = {theirs.get('backend', 'handwritten')}); this learner "
-            f"(learner.backend = {mine['backend']}) holds {_LAYOUTS[mine['layout']]}")
+            f"(learner.backend = {mine['backend']}) holds {_LAYOUTS[mine['layout']]}, and "
+            "they do not convert: resume or export it with the zenav that wrote it")
 
 
 _LAYOUTS = {"stacked": "flat stacked parameters and FusedAdam moments",

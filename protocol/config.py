@@ -140,11 +140,11 @@ class ActorsSection:
 class LearnerSection:
     algo: str = _f("sac", "learning algorithm", choices=("sac", "ddpg"))
     device: str = _f("cpu", "torch device", choices=("cpu", "cuda"))
-    backend: str = _f("compiled", "how an update is computed (the same math; learner/README.md): "
-                      "compiled = losses, gradients, Adam and Polyak as one torch.compile "
-                      "graph, compiled on the first update; autograd = eager PyTorch, "
-                      "readable top to bottom; handwritten = SAC only, hand-written "
-                      "backward passes", choices=("compiled", "autograd", "handwritten"))
+    backend: str = _f("compiled", "how SAC / DDPG compute an update, the same math "
+                      "(learner/README.md): compiled = losses, gradients, Adam and Polyak as "
+                      "one torch.compile graph, compiled at the first update (tens of "
+                      "seconds, once); autograd = eager PyTorch, readable top to bottom",
+                      choices=("compiled", "autograd"))
     threads: int = _f(1, "torch intra-op threads of the learner", min=1)
     replay_capacity: int = _f(100_000, "replay buffer size (paper)", min=1)
     batch_size: int = _f(128, "minibatch size (paper)", min=1)

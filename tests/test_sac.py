@@ -331,8 +331,9 @@ def test_learner_backend_selects_the_update(algo, backend, cls):
 
 def test_the_default_backend_is_compiled_and_others_are_rejected():
     assert load_config(None, []).learner.backend == "compiled"
-    with pytest.raises(ConfigError, match="learner.backend"):
-        load_config(None, ["learner.backend=jax"])
+    for other in ("jax", "handwritten"):  # the hand-written backward pass is gone
+        with pytest.raises(ConfigError, match="learner.backend"):
+            load_config(None, [f"learner.backend={other}"])
 
 
 def test_act_shapes_ranges_and_bad_obs():
