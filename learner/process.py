@@ -146,7 +146,7 @@ class Learner:
         self.incarnation = time.time_ns() // 1000  # tells actors this is a new process
         self.resumed_from: str | None = None
         self.resumed_updates = 0
-        self._first_update: tuple[float, int] | None = None  # (time, updates) of the first
+        self._first_update: tuple[float, int] | None = None  # (time, updates) after the first
         self._last_receipts = 0.0  # time.monotonic() of the last receipts
         self.owed_max = 0  # the most updates owed after a drain, since the first update
         self._owed_sum, self._owed_samples = 0, 0  # owed at each receipt, for the mean
@@ -246,10 +246,10 @@ class Learner:
 
     def update(self, n: int) -> None:
         lc = self.cfg.learner
-        if self._first_update is None and n > 0:
-            self._first_update = (time.monotonic(), self.agent.updates)
         for _ in range(n):
             self.agent.update(self.buffer.sample_torch(lc.batch_size, self.agent.device))
+            if self._first_update is None:  # after it: the compiled backend compiles in it
+                self._first_update = (time.monotonic(), self.agent.updates)
             if self.agent.updates % lc.broadcast_every == 0:
                 self.broadcast()
             self.maybe_publish_receipts()
@@ -324,7 +324,7 @@ class Learner:
         return values
 
     def _mean_update_rate(self) -> float:
-        """Updates per second since this process's first update."""
+        """Updates per second since this process's first update ended."""
         if self._first_update is None:
             return 0.0
         t0, u0 = self._first_update
