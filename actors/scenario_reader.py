@@ -146,7 +146,13 @@ def load_scenario(world: str | Path) -> Scenario:
     path = resolve_world(world)
     source = str(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{source}: not UTF-8 text (byte {exc.start}): not a scenario "
+                            f"file") from None
+    except OSError as exc:
+        raise ScenarioError(f"{source}: cannot read the scenario file: {exc.strerror}"
+                            ) from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
     return parse_scenario(data, source, default_name=path.stem)

@@ -14,8 +14,8 @@ import sys
 import threading
 from typing import Any, Sequence
 
+from deploy.errors import EX_CONFIG, config_problem
 from deploy.runtime.cli_args import add_config_arguments  # noqa: F401  (re-exported)
-from deploy.runtime.config import ConfigError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -81,13 +81,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return int(module.run(args) or 0)
-    except ConfigError as exc:
-        print(f"zenav {name}: configuration error: {exc}", file=sys.stderr)
-        return 2
     except Terminated:
         return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         return 130
+    except ConnectionError as exc:  # open_session: no router answered, a port in use
+        print(f"zenav {name}: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        problem = config_problem(exc)
+        if problem is None:
+            raise  # a bug: its traceback
+        print(f"zenav {name}: configuration error: {problem}", file=sys.stderr)
+        return EX_CONFIG
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)

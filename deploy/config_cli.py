@@ -15,8 +15,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.effective:
-        print(load_config(args.config, args.overrides).to_toml())
-    else:
-        print(describe())
+    cfg = load_config(args.config, args.overrides)  # a bad --config / --set fails here too
+    print(cfg.to_toml() if args.effective else describe())
     return 0

@@ -10,6 +10,11 @@ A restartable child that dies is started again: at once if it had run for
 to :data:`MAX_BACKOFF_S` (a child that cannot start must not spin). It is given up
 after ``max_restarts`` quick deaths in a row. Each start is logged with the pid
 (``<name> started (pid N)``), which is how scripts find a role's process.
+
+A child that cannot start for a configuration reason (:func:`deploy.errors.config_problem`:
+a bad key, a missing world file) logs that in one line and exits with
+:data:`deploy.errors.EX_CONFIG`; it is never restarted (it would fail the same way) and
+is reported at once as failed for good.
 """
 
 from __future__ import annotations
@@ -18,10 +23,13 @@ import logging
 import multiprocessing as mp
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Self
+
+from deploy.errors import EX_CONFIG, config_problem
 
 log = logging.getLogger("zenav.up")
 
@@ -47,13 +55,24 @@ class Child:
     exit_codes: list[int] = field(default_factory=list)
     started_at: float = 0.0  # time.monotonic() of the last start
     restart_at: float | None = None  # a restart is due then
+    starts: dict[int, float] = field(default_factory=dict)  # pid -> its started_at
+    restart_args: Callable[[], tuple] | None = None  # the args of each restart
 
     def start(self) -> None:
-        self.process = _CTX.Process(target=self.target, args=self.args, name=self.name,
-                                    daemon=False)
+        self.process = _CTX.Process(target=_run_child, args=(self.name, self.target,
+                                                             self.args),
+                                    name=self.name, daemon=False)
         self.process.start()
         self.started_at, self.restart_at = time.monotonic(), None
+        self.starts[self.process.pid] = self.started_at
         log.info("%s started (pid %d)", self.name, self.process.pid)
+
+    def start_again(self) -> None:
+        """Start again, with ``restart_args()`` if given (e.g. what is left to do)."""
+        self.restarts += 1
+        if self.restart_args is not None:
+            self.args = self.restart_args()
+        self.start()
 
     @property
     def alive(self) -> bool:
@@ -72,8 +91,11 @@ class Supervisor:
         self.max_restarts = max_restarts
 
     def add(self, name: str, target: Callable[..., Any], *args: Any,
-            restart: bool = False) -> Child:
-        child = Child(name, target, args, restart)
+            restart: bool = False, restart_args: Callable[[], tuple] | None = None
+            ) -> Child:
+        """Start ``target(*args)`` as child ``name``; a restart (``restart``) calls
+        ``target(*restart_args())`` when that is given."""
+        child = Child(name, target, args, restart, restart_args=restart_args)
         child.start()
         self.children.append(child)
         return child
@@ -95,8 +117,7 @@ class Supervisor:
         now = time.monotonic()
         for child in self.children:
             if child.restart_at is not None and child.restart and now >= child.restart_at:
-                child.restarts += 1
-                child.start()
+                child.start_again()
                 continue
             proc = child.process
             if proc is None or proc.is_alive() or proc.exitcode is None:
@@ -108,6 +129,11 @@ class Supervisor:
             if code == 0:
                 log.info("%s finished", child.name)
                 continue
+            if code == EX_CONFIG:
+                log.error("%s cannot start: configuration error (exit code %d); not "
+                          "restarting it", child.name, code)
+                dead_for_good.append(child)
+                continue
             ran_s = now - child.started_at
             child.quick_deaths = 0 if ran_s >= STABLE_S else child.quick_deaths + 1
             if child.restart and child.quick_deaths <= self.max_restarts:
@@ -118,8 +144,7 @@ class Supervisor:
                             "(restart %d)", child.name, _describe_exit(code), ran_s, delay,
                             child.restarts + 1)
                 if delay == 0.0:
-                    child.restarts += 1
-                    child.start()
+                    child.start_again()
             else:
                 log.error("%s exited with code %s", child.name, _describe_exit(code))
                 dead_for_good.append(child)
@@ -151,6 +176,20 @@ class Supervisor:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def _run_child(name: str, target: Callable[..., Any], args: tuple) -> None:
+    """Spawn target of every child: ``target(*args)``; a configuration error becomes one
+    logged line and exit code EX_CONFIG instead of a traceback and a restart."""
+    try:
+        target(*args)
+    except Exception as exc:
+        problem = config_problem(exc)
+        if problem is None:
+            raise
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+        log.error("%s: configuration error: %s", name, problem)
+        sys.exit(EX_CONFIG)
 
 
 def _describe_exit(code: int) -> str:

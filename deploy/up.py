@@ -1,10 +1,14 @@
 """``zenav up``: a whole training on this machine.
 
-Starts a Zenoh router in this process (loopback, multicast scouting off), then spawns
-the learner, the recorder, the depth service (camera mode) and ``actors.count`` actors;
-shows live progress; stops after ``--steps`` env steps, on Ctrl-C or SIGTERM; shuts the
-roles down in the order that loses nothing (actors flush, then the learner drains and
-checkpoints, then the recorder closes its file); writes ``summary.json``.
+Checks what it can before it starts anything (the world file, the Zenoh configuration
+file), then starts a Zenoh router in this process (loopback, multicast scouting off),
+spawns the learner, the recorder, the depth service (camera mode) and ``actors.count``
+actors; shows live progress; stops once every actor has done its share of ``--steps``
+env steps (counted by each actor process itself: a metrics message cannot end the run,
+see :mod:`deploy.run_totals`), on Ctrl-C or SIGTERM, or when a role fails for good (a
+role that exits with a configuration error is not restarted); shuts the roles down in the
+order that loses nothing (actors flush, then the learner drains and checkpoints, then the
+recorder closes its file); writes ``summary.json``.
 """
 
 from __future__ import annotations
@@ -17,12 +21,14 @@ import math
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from actors.process import limit_threads, run_actor
+from actors.scenario_reader import load_scenario
+from deploy.errors import EX_CONFIG
 from deploy.progress import ProgressDisplay
+from deploy.run_totals import RunTotals
 from deploy.runtime.cli_args import add_config_arguments
 from deploy.runtime.config import RunConfig, load_config
 from deploy.runtime.session import (
@@ -31,6 +37,7 @@ from deploy.runtime.session import (
     open_session,
     start_router,
     stop_on_signals,
+    zenoh_config,
 )
 from deploy.supervisor import Supervisor
 from depth_service.service import run_depth_service
@@ -76,57 +83,24 @@ def flag_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
-@dataclass
-class RunTotals:
-    """What the launcher hears on ``metrics/**`` and ``episodes/**`` (Zenoh threads)."""
-
-    actors: dict[int, dict[str, Any]] = field(default_factory=dict)  # newest metrics
-    banked: dict[str, int] = field(default_factory=dict)  # earlier incarnations' counts
-    learner: dict[str, Any] = field(default_factory=dict)
-    episodes: int = 0
-    arrivals: int = 0  # episodes with at least one goal reached
-    recent_returns: list[float] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    BANKED = ("env_steps", "transitions_sent", "goals_reached", "collisions", "episodes")
-
-    def on_actor(self, ident: int, values: dict[str, Any]) -> None:
-        with self.lock:
-            old = self.actors.get(ident)
-            if old is not None and values["env_steps"] < old["env_steps"]:
-                for k in self.BANKED:  # a restarted actor counts from 0 again
-                    self.banked[k] = self.banked.get(k, 0) + int(old[k])
-            self.actors[ident] = values
-
-    def total(self, key: str) -> int:
-        with self.lock:
-            return self.banked.get(key, 0) + sum(int(v[key]) for v in self.actors.values())
-
-    def on_episode(self, ep: Any) -> None:
-        with self.lock:
-            self.episodes += 1
-            self.arrivals += ep.goals_reached > 0
-            self.recent_returns = (self.recent_returns + [ep.episode_return])[-50:]
-
-
 def _listen(totals: RunTotals, session, cfg: RunConfig) -> list:
     keys = Keys(cfg.run.name)
 
     def on_metrics(sample) -> None:
         try:
             m = decode_metrics(sample.payload.to_bytes())
-        except ProtocolError:
+        except ProtocolError as exc:
+            totals.ignore("malformed", str(sample.key_expr), str(exc))
             return
-        if m.component == "learner":
-            totals.learner = m.values
-        elif m.component.startswith("actor-"):
-            totals.on_actor(int(m.component[6:]), m.values)
+        totals.on_metrics(m.component, m.values)
 
     def on_episode(sample) -> None:
         try:
-            totals.on_episode(decode_episode(sample.payload.to_bytes()))
-        except ProtocolError:
+            ep = decode_episode(sample.payload.to_bytes())
+        except ProtocolError as exc:
+            totals.ignore("malformed", str(sample.key_expr), str(exc))
             return
+        totals.on_episode(ep)
 
     return [session.declare_subscriber(keys.metrics_all, on_metrics),
             session.declare_subscriber(keys.episodes_all, on_episode)]
@@ -148,9 +122,18 @@ def run(args: argparse.Namespace) -> int:
     return launch(cfg, steps=args.steps, json_path=args.json, quiet=args.quiet)
 
 
+def check_before_start(cfg: RunConfig) -> None:
+    """What would make every role fail at once, checked before anything starts: the
+    world (a built-in or a readable scenario file: ScenarioError) and the Zenoh
+    configuration file (ConfigError)."""
+    load_scenario(cfg.env.world)
+    zenoh_config(cfg, "launcher")
+
+
 def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = None,
            quiet: bool = False) -> int:
     """Run the whole system until ``steps`` env steps (or a signal); 0 on success."""
+    check_before_start(cfg)
     run_dir = Path(cfg.run.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     kept = keep_previous_leg(run_dir, _mcap_path(cfg) if cfg.recorder.enabled else None)
@@ -168,14 +151,15 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
     limit_threads(1)  # inherited by the spawned children
     router = start_router([endpoint], cfg)
     monitor = open_session(child, "launcher")
-    totals = RunTotals()
-    subs = _listen(totals, monitor, cfg)
     sup = Supervisor()
-    started = time.monotonic()
-    failure: str | None = None
     count = cfg.actors.count
     per_actor = math.ceil(steps / count) if steps else None
-    actor_names = [f"actor-{cfg.actors.first_id + i}" for i in range(count)]
+    actor_ids = [cfg.actors.first_id + i for i in range(count)]
+    actor_names = [f"actor-{i}" for i in actor_ids]
+    totals = RunTotals(frozenset(actor_ids), per_actor, lambda name: _starts(sup, name))
+    subs = _listen(totals, monitor, cfg)
+    started = time.monotonic()
+    failure: str | None = None
     try:
         # A learner that dies is restarted: it resumes from its newest checkpoint.
         sup.add("learner", run_learner, toml, str(run_dir), False, load_transitions,
@@ -187,23 +171,37 @@ def launch(cfg: RunConfig, steps: int | None = None, json_path: str | None = Non
         # Actors publish only once the learner (and recorder) listen: nothing is lost.
         _wait_for_roles(monitor, cfg, sup, [n for n in ("learner", "recorder", "depth")
                                             if any(c.name == n for c in sup.children)])
-        for i, name in enumerate(actor_names):
-            sup.add(name, run_actor, toml, cfg.actors.first_id + i, per_actor,
-                    restart=cfg.actors.restart)
+        for ident, name in zip(actor_ids, actor_names):
+            # A restarted actor does what is left of its share (its earlier processes'
+            # checked metrics say how much they did).
+            remaining = None if per_actor is None else (
+                lambda ident=ident: (toml, ident, max(0, per_actor - totals.done_by(ident))))
+            sup.add(name, run_actor, toml, ident, per_actor, restart=cfg.actors.restart,
+                    restart_args=remaining)
         display = ProgressDisplay(totals, steps, quiet=quiet)
+        failed: set[str] = set()
         with display:
             while not stop.is_set():
                 dead = sup.poll()
+                failed |= {c.name for c in dead}
+                misconfigured = [c.name for c in dead if c.exit_codes[-1] == EX_CONFIG]
+                if misconfigured:
+                    failure = (f"{misconfigured[0]} cannot start: configuration error (see "
+                               f"its message above); stopping the run")
+                    break
                 if any(c.name == "learner" for c in dead):
-                    code = sup.children[0].exit_codes[-1]
+                    code = sup.child("learner").exit_codes[-1]
                     failure = f"the learner died (exit code {code}); stopping the run"
                     break
                 if any(c.name not in actor_names for c in dead):
                     failure = f"{dead[0].name} died; stopping the run"
                     break
-                if steps is not None and totals.total("env_steps") >= steps:
-                    break
-                if all(_finished(c) for c in sup.children if c.name in actor_names):
+                # Each actor stops itself after its share: the run ends by their own
+                # counts, never by what metrics messages claim.
+                if all(_finished(c) or c.name in failed for c in sup.children
+                       if c.name in actor_names):
+                    if failed:
+                        failure = f"{', '.join(sorted(failed))} failed for good"
                     break
                 display.update()
                 time.sleep(0.2)
@@ -254,6 +252,9 @@ def _wait_for_roles(session, cfg: RunConfig, sup: Supervisor, roles: list[str],
             if not missing:
                 return
             dead = sup.poll()
+            if dead and dead[0].exit_codes[-1] == EX_CONFIG:
+                raise RuntimeError(f"{dead[0].name} cannot start: configuration error (see "
+                                   f"its message above)")
             if dead:
                 raise RuntimeError(f"{dead[0].name} exited with code "
                                    f"{dead[0].exit_codes[-1]} while starting")
@@ -267,6 +268,14 @@ def _wait_for_roles(session, cfg: RunConfig, sup: Supervisor, roles: list[str],
 
 def _finished(child) -> bool:
     return child.process is None and bool(child.exit_codes) and child.exit_codes[-1] == 0
+
+
+def _starts(sup: Supervisor, name: str) -> dict[int, float]:
+    """``{pid: start time}`` of child ``name``'s processes (empty before it starts)."""
+    try:
+        return sup.child(name).starts
+    except KeyError:
+        return {}
 
 
 LEG_FILES = ("summary.json", "config.toml", "learner.json")
@@ -364,4 +373,7 @@ def make_summary(cfg: RunConfig, totals: RunTotals, run_dir: Path, wall_s: float
                               if c.name.startswith("actor-")),
         "learner_restarts": sum(c.restarts for c in sup.children if c.name == "learner"),
         "per_actor": per_actor, "checkpoint": learner.get("checkpoint"),
+        # Metrics and episodes messages that failed the checks of deploy.run_totals
+        # (forged or malformed), by reason; they count nowhere above.
+        "metrics_ignored": totals.ignored_counts(),
     }

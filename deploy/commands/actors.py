@@ -21,7 +21,9 @@ import threading
 import time
 
 from actors.process import limit_threads, run_actor
+from actors.scenario_reader import load_scenario
 from deploy.commands.common import add_role_arguments, role_config
+from deploy.runtime.config import set_key
 from deploy.runtime.session import (
     ROUTER_WAIT_S,
     AliveWatcher,
@@ -85,21 +87,23 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = role_config(args)
     if args.count is not None:
-        cfg.actors.count = args.count
-    if cfg.actors.count < 1:
-        raise SystemExit("zenav actors: --count must be at least 1")
+        set_key(cfg, "actors.count", args.count, "--count")
+    if args.steps is not None and args.steps < 1:
+        raise SystemExit("zenav actors: --steps must be positive")
+    if args.first_id not in (None, "auto"):
+        try:
+            first_id = int(args.first_id)
+        except ValueError:
+            raise SystemExit(f"zenav actors: --first-id must be an integer or 'auto', "
+                             f"got {args.first_id!r}") from None
+        set_key(cfg, "actors.first_id", first_id, "--first-id")
+    load_scenario(cfg.env.world)  # a missing world fails here once, not in every actor
     session = claim = None
     if args.first_id == "auto":
         session = open_session(cfg, "actors", wait_s=ROUTER_WAIT_S)
         cfg.actors.first_id, claim = claim_first_id(session, cfg, cfg.actors.count)
         log.info("--first-id auto: actor ids %d..%d", cfg.actors.first_id,
                  cfg.actors.first_id + cfg.actors.count - 1)
-    elif args.first_id is not None:
-        try:
-            cfg.actors.first_id = int(args.first_id)
-        except ValueError:
-            raise SystemExit(f"zenav actors: --first-id must be an integer or 'auto', "
-                             f"got {args.first_id!r}") from None
     stop = threading.Event()
     stop_on_signals(stop, (signal.SIGINT, signal.SIGTERM))
     limit_threads(1)

@@ -36,6 +36,7 @@ TEMPLATES = Path(__file__).resolve().parents[1] / "tls"
 """``deploy/tls/``: ``router.json5`` and ``client.json5``."""
 
 CA_NAME = "zenav-ca"
+MAX_DAYS = 36_500  # 100 years; beyond, some X.509 libraries reject the dates
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hosts", required=True, metavar="HOST[,HOST...]",
                         help="names and addresses clients use to reach the router "
                              "(comma separated, e.g. gpu-box,10.0.0.1)")
-    parser.add_argument("--days", type=int, default=825, help="certificate lifetime")
+    parser.add_argument("--days", type=int, default=825,
+                        help=f"certificate lifetime, 1..{MAX_DAYS} days")
     parser.add_argument("--roles", default=",".join(ROLES),
                         help=f"roles to make certificates for (default: {','.join(ROLES)})")
     parser.add_argument("--install-dir", metavar="DIR",
@@ -70,7 +72,8 @@ def _openssl(*args: str) -> None:
         raise SystemExit("zenav certs: the openssl command line tool is not on PATH")
     done = subprocess.run([exe, *args], capture_output=True, text=True)
     if done.returncode != 0:
-        raise SystemExit(f"zenav certs: openssl {args[0]} failed: {done.stderr.strip()}")
+        detail = " ".join(done.stderr.split())  # openssl's lines, as one
+        raise SystemExit(f"zenav certs: openssl {args[0]} failed: {detail}")
 
 
 def _key(path: Path) -> None:
@@ -136,7 +139,14 @@ def make_certs(out: str | Path, hosts: list[str], roles: list[str] = list(ROLES)
         raise SystemExit(f"zenav certs: unknown role(s) {unknown}; known: {list(ROLES)}")
     if not hosts or not all(hosts):
         raise SystemExit("zenav certs: --hosts needs at least one name or address")
-    out.mkdir(parents=True, exist_ok=True)
+    if not 1 <= days <= MAX_DAYS:
+        raise SystemExit(f"zenav certs: --days must be 1..{MAX_DAYS}, got {days}")
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"zenav certs: --out {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SystemExit(f"zenav certs: cannot make --out {out}: {exc.strerror}") from None
     if force or not (out / "ca.pem").exists() or not (out / "ca-key.pem").exists():
         make_ca(out, days)
     sans = san_entries(hosts)

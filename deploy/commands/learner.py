@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from deploy.commands.common import add_role_arguments, role_config
+from deploy.runtime.config import set_key
 from learner.process import run_learner
 from recorder.reader import load_transitions
 
@@ -22,9 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = role_config(args)
     if args.run_dir:
-        cfg.run.run_dir = args.run_dir
+        set_key(cfg, "run.run_dir", args.run_dir, "--run-dir")
     if args.warm_start:
-        cfg.learner.warm_start = args.warm_start
+        set_key(cfg, "learner.warm_start", args.warm_start, "--warm-start")
     run_learner(cfg.to_toml(), cfg.run.run_dir, handle_sigint=True,
                 load_transitions=load_transitions)
     return 0

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import argparse
 
-from deploy.runtime.config import RunConfig, load_config
+from deploy.runtime.config import RunConfig, load_config, set_key
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,10 +32,10 @@ def add_role_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
-    """The run config of ``--config`` / ``--set`` with ``--connect`` / ``--listen`` on top."""
+    """The run config of ``--config`` / ``--set`` with ``--connect`` / ``--listen`` on top
+    (validated like ``zenoh.connect`` / ``zenoh.listen``: a ConfigError names the flag)."""
     cfg = load_config(args.config, args.overrides)
-    if getattr(args, "connect", None):
-        cfg.zenoh.connect = list(args.connect)
-    if getattr(args, "listen", None):
-        cfg.zenoh.listen = list(args.listen)
+    for flag in ("connect", "listen"):
+        if getattr(args, flag, None):
+            set_key(cfg, f"zenoh.{flag}", list(getattr(args, flag)), f"--{flag}")
     return cfg

@@ -2,8 +2,12 @@
 
 Each section is a dataclass whose defaults are the paper's values (Tran & Ly) or, where
 the paper is silent, a documented choice. A field's
-``metadata`` may carry ``min`` / ``max`` (inclusive) and ``choices``; loading checks
-types and ranges and names the offending key and file in the error.
+``metadata`` may carry ``min`` / ``max`` (inclusive), ``choices`` and ``check`` (a
+function returning what is wrong with a value, or None); loading checks types and ranges
+and names the offending key and file in the error. Every integer is within int64 (the
+wire's integers), whatever its own range; the run name is a key-expression chunk and
+Zenoh endpoints are ``<scheme>/<host>:<port>``, so a bad value fails here, once, instead
+of in every process that uses it.
 
 Usage::
 
@@ -15,12 +19,17 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import ipaddress
 import json
+import re
 import tomllib
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from protocol.codec import INT64_MAX, NAME_PATTERN
 
 
 class ConfigError(ValueError):
@@ -28,17 +37,66 @@ class ConfigError(ValueError):
 
 
 def _f(default: Any, doc: str, *, min: float | None = None, max: float | None = None,
-       choices: tuple | None = None) -> Any:
-    """A dataclass field with a docstring and optional range / choice constraints."""
-    meta = {"doc": doc, "min": min, "max": max, "choices": choices}
+       choices: tuple | None = None, check: Callable[[Any], str | None] | None = None
+       ) -> Any:
+    """A dataclass field with a docstring and optional range / choice / ``check``
+    constraints (``check(value)`` says what is wrong, None when nothing is)."""
+    meta = {"doc": doc, "min": min, "max": max, "choices": choices, "check": check}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
+_NAME_RE = re.compile(NAME_PATTERN)
+
+
+def check_run_name(value: str) -> str | None:
+    """Why ``value`` is no key-expression chunk (:data:`protocol.codec.NAME_PATTERN`)."""
+    if _NAME_RE.fullmatch(value):
+        return None
+    return (f"{value!r} is not a valid name: use 1-128 of A-Z a-z 0-9 _ . - (not starting "
+            f"with . or -), no / * $ ? # or spaces")
+
+
+HOST_PORT_SCHEMES = ("tcp", "udp", "tls", "quic", "ws")
+"""Zenoh link schemes whose address is ``host:port``."""
+PATH_SCHEMES = ("unixsock-stream",)
+"""Zenoh link schemes whose address is a path."""
+_HOST_RE = re.compile(r"[A-Za-z0-9_]([A-Za-z0-9_.-]{0,252})")
+
+
+def check_endpoint(value: str) -> str | None:
+    """Why ``value`` is not a Zenoh endpoint ``<scheme>/<host>:<port>[?meta][#config]``
+    (port 1-65535, host a name, an IPv4 or a bracketed IPv6 address), or None."""
+    form = (f"{value!r} is not an endpoint: expected <scheme>/<host>:<port>, e.g. "
+            f"tcp/10.0.0.1:7447 (schemes: {', '.join(HOST_PORT_SCHEMES + PATH_SCHEMES)})")
+    scheme, slash, rest = value.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if not slash or not address:
+        return form
+    if scheme in PATH_SCHEMES:
+        return None
+    if scheme not in HOST_PORT_SCHEMES:
+        return form
+    host, colon, port = address.rpartition(":")
+    if not colon or not host:
+        return form
+    if not (port.isascii() and port.isdigit() and 1 <= int(port) <= 65535):
+        return f"{value!r}: port {port!r} is not a number from 1 to 65535"
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            return f"{value!r}: {host} is not an IPv6 address"
+    elif not _HOST_RE.fullmatch(host):
+        return f"{value!r}: {host!r} is not a host name or address"
+    return None
+
+
 @dataclass
 class RunSection:
-    name: str = _f("zenav", "run name; every key expression lives under zenav/<name>/")
+    name: str = _f("zenav", "run name; every key expression lives under zenav/<name>/ "
+                   "(1-128 of A-Z a-z 0-9 _ . -)", check=check_run_name)
     seed: int = _f(0, "base random seed; actor i uses seed + i", min=0)
     run_dir: str = _f("runs/latest", "where checkpoints, run.mcap and summary.json go")
 
@@ -47,8 +105,10 @@ class RunSection:
 class ZenohSection:
     mode: str = _f("peer", "zenoh session mode of non-router processes",
                    choices=("peer", "client"))
-    connect: list[str] = _f([], "endpoints to connect to, e.g. tcp/10.0.0.1:7447")
-    listen: list[str] = _f([], "endpoints the router listens on (zenav up: loopback)")
+    connect: list[str] = _f([], "endpoints to connect to, e.g. tcp/10.0.0.1:7447",
+                            check=check_endpoint)
+    listen: list[str] = _f([], "endpoints the router listens on (zenav up: loopback)",
+                           check=check_endpoint)
     multicast_scouting: bool = _f(False, "multicast discovery; off so nothing leaves the host")
     config_file: str = _f("", "optional zenoh JSON5 config merged first (TLS, ACL)")
     shared_memory: bool = _f(False, "Zenoh shared memory between processes of one host; "
@@ -158,21 +218,24 @@ class ActorsSection:
                             "not yet confirmed by the learner (bounds policy lag); 0 = "
                             "never pause", min=0)
     restart: bool = _f(True, "zenav up restarts an actor that died")
-    threads: int = _f(1, "torch / BLAS threads per actor", min=1)
+    threads: int = _f(1, "torch / BLAS threads per actor", min=1, max=1024)
 
 
 @dataclass
 class LearnerSection:
     algo: str = _f("sac", "learning algorithm", choices=("sac", "ddpg"))
     device: str = _f("cpu", "torch device", choices=("cpu", "cuda"))
-    threads: int = _f(1, "torch intra-op threads of the learner", min=1)
-    replay_capacity: int = _f(100_000, "replay buffer size (paper)", min=1)
-    batch_size: int = _f(128, "minibatch size (paper)", min=1)
-    warmup_steps: int = _f(1000, "transitions in the buffer before the first update", min=0)
+    threads: int = _f(1, "torch intra-op threads of the learner", min=1, max=1024)
+    replay_capacity: int = _f(100_000, "replay buffer size (paper); it is allocated at "
+                              "start", min=1, max=10_000_000)
+    batch_size: int = _f(128, "minibatch size (paper); at most replay_capacity", min=1,
+                         max=65_536)
+    warmup_steps: int = _f(1000, "transitions in the buffer before the first update "
+                           "(above replay_capacity: never)", min=0, max=10**12)
     utd_ratio: float = _f(1.0, "gradient updates per received transition", min=0.0)
     max_behind: int = _f(500, "rate limiter: actors pause while the learner owes more "
                          "updates than this (to keep utd_ratio); 0 = never (updates "
-                         "decoupled from data)", min=0)
+                         "decoupled from data)", min=0, max=1_000_000_000)
     broadcast_every: int = _f(200, "broadcast weights every K updates", min=1)
     checkpoint_every_s: float = _f(120.0, "periodic checkpoint interval", min=1.0)
     save_replay: bool = _f(True, "store the replay buffer in checkpoints")
@@ -182,7 +245,8 @@ class LearnerSection:
 
 @dataclass
 class SACSection:
-    hidden: list[int] = _f([256, 256], "hidden layer widths of actor and critics", min=1)
+    hidden: list[int] = _f([256, 256], "hidden layer widths of actor and critics", min=1,
+                           max=65_536)
     activation: str = _f("relu", "hidden activation", choices=("relu", "elu", "tanh"))
     lr_actor: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
     lr_critic: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
@@ -197,7 +261,8 @@ class SACSection:
 
 @dataclass
 class DDPGSection:
-    hidden: list[int] = _f([512, 512, 512], "hidden widths (Tai et al.: 3 x 512)", min=1)
+    hidden: list[int] = _f([512, 512, 512], "hidden widths (Tai et al.: 3 x 512)", min=1,
+                           max=65_536)
     activation: str = _f("relu", "hidden activation", choices=("relu", "elu", "tanh"))
     lr_actor: float = _f(1e-4, "Adam learning rate (paper / Tai et al.)", min=0.0)
     lr_critic: float = _f(1e-4, "Adam learning rate (paper)", min=0.0)
@@ -213,11 +278,12 @@ class DepthSection:
     model: str = _f("small", "network variant", choices=("small", "resnet18"))
     weights: str = _f("", "checkpoint file or monodepth2 folder; empty = shipped default")
     device: str = _f("cpu", "torch device of the depth service", choices=("cpu", "cuda"))
-    threads: int = _f(1, "torch threads of the depth service", min=1)
+    threads: int = _f(1, "torch threads of the depth service", min=1, max=1024)
     max_batch: int = _f(8, "frames per forward pass", min=1, max=1024)
     max_wait_ms: float = _f(5.0, "wait this long to fill a batch", min=0.0)
     timeout_s: float = _f(5.0, "actor's query timeout before it retries", min=0.01)
-    row_band: int = _f(1, "rows sampled around the middle row (1 = the paper)", min=1)
+    row_band: int = _f(1, "rows sampled around the middle row (1 = the paper)", min=1,
+                       max=4096)
     min_depth_m: float = _f(0.1, "disp_to_depth minimum depth", min=0.0)
     max_depth_m: float = _f(100.0, "disp_to_depth maximum depth", min=0.0)
 
@@ -226,7 +292,7 @@ class DepthSection:
 class RecorderSection:
     enabled: bool = _f(True, "zenav up records zenav/<run>/** to run.mcap")
     path: str = _f("", "output file; empty = RUN_DIR/run.mcap")
-    chunk_size: int = _f(262_144, "MCAP chunk size in bytes", min=1024)
+    chunk_size: int = _f(262_144, "MCAP chunk size in bytes", min=1024, max=2**30)
     flush_interval_s: float = _f(1.0, "close a chunk at least this often", min=0.01)
     camera_every: int = _f(10, "record every k-th camera frame as CompressedImage", min=1)
     foxglove: bool = _f(True, "also write Foxglove channels (pose, scan, tf, camera, "
@@ -305,6 +371,8 @@ def _check_scalar(value: Any, hint: Any, fld: dataclasses.Field, where: str) -> 
     if not ok:
         raise ConfigError(f"{where}: expected {hint.__name__}, got "
                           f"{type(value).__name__} {value!r}")
+    if hint is int and not -INT64_MAX - 1 <= value <= INT64_MAX:
+        raise ConfigError(f"{where}: {value} does not fit in a 64-bit integer")
     if hint is float:
         value = float(value)
         if value != value or value in (float("inf"), float("-inf")):
@@ -316,11 +384,14 @@ def _check_scalar(value: Any, hint: Any, fld: dataclasses.Field, where: str) -> 
         raise ConfigError(f"{where}: {value!r} is below the minimum {meta['min']}")
     if meta.get("max") is not None and value > meta["max"]:
         raise ConfigError(f"{where}: {value!r} is above the maximum {meta['max']}")
+    if meta.get("check") is not None and (problem := meta["check"](value)) is not None:
+        raise ConfigError(f"{where}: {problem}")
     return value
 
 
-def _apply(cfg: RunConfig, data: dict[str, Any], source: str) -> None:
-    """Overlay a parsed TOML mapping onto ``cfg`` in place, validating every key."""
+def _apply(cfg: RunConfig, data: dict[str, Any], source: str, cross: bool = True) -> None:
+    """Overlay a parsed TOML mapping onto ``cfg`` in place, validating every key, then
+    (``cross``) the constraints between keys."""
     sections = {f.name: f for f in dataclasses.fields(cfg)}
     for sname, svalues in data.items():
         if sname not in sections:
@@ -340,7 +411,8 @@ def _apply(cfg: RunConfig, data: dict[str, Any], source: str) -> None:
                 raise ConfigError(f"{where}: unknown key; known keys of [{sname}]: "
                                   f"{sorted(fields)}")
             setattr(section, key, _check_value(value, hints[key], fields[key], where))
-    _check_cross(cfg, source)
+    if cross:
+        _check_cross(cfg, source)
 
 
 def _check_cross(cfg: RunConfig, source: str) -> None:
@@ -353,6 +425,13 @@ def _check_cross(cfg: RunConfig, source: str) -> None:
     for name in ("sac", "ddpg"):
         if not getattr(cfg, name).hidden or min(getattr(cfg, name).hidden) < 1:
             raise ConfigError(f"{source}: {name}.hidden needs at least one positive width")
+    lc = cfg.learner
+    if lc.batch_size > lc.replay_capacity:  # else the learner never updates
+        raise ConfigError(f"{source}: learner.batch_size ({lc.batch_size}) must not exceed "
+                          f"learner.replay_capacity ({lc.replay_capacity})")
+    if cfg.actors.first_id + cfg.actors.count - 1 > INT64_MAX:  # ids are int64 on the wire
+        raise ConfigError(f"{source}: actors.first_id + actors.count - 1 does not fit in a "
+                          f"64-bit integer")
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -376,21 +455,45 @@ def keys_set(overrides: typing.Sequence[str] | None, section: str) -> set[str]:
     return {key for sec, key, _ in map(parse_override, overrides or ()) if sec == section}
 
 
+def read_toml(path: Path, what: str) -> dict[str, Any]:
+    """The TOML table in the file at ``path``; a one-line ConfigError naming ``what`` and
+    the path when it is missing, not a file, unreadable, not UTF-8 text or not TOML."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {what} not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: {what} is a folder, not a file") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: {what} is not UTF-8 text (byte {exc.start})") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the {what}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def set_key(cfg: RunConfig, key: str, value: Any, source: str) -> None:
+    """Set ``section.key`` of ``cfg`` to ``value``, validated like a file's (a command's
+    own flag, e.g. ``zenav actors --first-id``; ``source`` names it in the error)."""
+    section, name = key.split(".", 1)
+    _apply(cfg, {section: {name: value}}, source)
+
+
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> RunConfig:
     """Defaults, then the TOML file at ``path`` (if any), then ``--set`` overrides."""
     cfg = RunConfig()
+    sources = []
     if path is not None:
         p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: config file not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-        _apply(cfg, data, str(p))
+        _apply(cfg, read_toml(p, "config file"), str(p), cross=False)
+        sources.append(str(p))
     for text in overrides:
         section, key, value = parse_override(text)
-        _apply(cfg, {section: {key: value}}, f"--set {text}")
+        _apply(cfg, {section: {key: value}}, f"--set {text}", cross=False)
+    if overrides:
+        sources.append("--set")
+    # Between keys once all are in: --set a=1 --set b=2 must not fail on a alone.
+    _check_cross(cfg, " + ".join(sources) or "defaults")
     return cfg
 
 
@@ -408,7 +511,7 @@ def describe() -> str:
 
 
 __all__ = ["ConfigError", "RunConfig", "load_config", "parse_override", "keys_set",
-           "describe"] + [
+           "describe", "read_toml", "set_key", "check_endpoint", "check_run_name"] + [
     n for n, v in dict(globals()).items() if isinstance(v, type) and n.endswith("Section")
 ]
 

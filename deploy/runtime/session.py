@@ -43,6 +43,8 @@ import _thread
 import ipaddress
 import json
 import logging
+import os
+import re
 import signal
 import socket
 import threading
@@ -53,7 +55,7 @@ from typing import Any
 import zenoh
 
 from protocol.codec import ProtocolError
-from deploy.runtime.config import RunConfig, ZenohSection
+from deploy.runtime.config import ConfigError, RunConfig, ZenohSection
 from protocol.keys import Keys, check_name
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -135,6 +137,35 @@ def role_stop_event(handle_sigint: bool) -> threading.Event:
     return stop
 
 
+def _config_file(path: str) -> zenoh.Config:
+    """The Zenoh configuration in the JSON5 file at ``path``; a one-line ConfigError when
+    it is missing, not a file or not a valid Zenoh configuration."""
+    where = f"zenoh.config_file {path!r}"
+    if not os.path.exists(path):
+        raise ConfigError(f"{where}: no such file")
+    if not os.path.isfile(path):
+        raise ConfigError(f"{where}: not a file")
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:  # invalid JSON5 or an unknown / ill-typed Zenoh key
+        text = str(exc)
+        # A JSON5 syntax error draws the line with a caret: keep its position and reason.
+        syntax = re.search(r"-->\s*(\d+:\d+).*?=\s*([^\n]+)", text, re.S)
+        detail = (f"JSON5 syntax error at line:column {syntax[1]}: {one_line(syntax[2])}"
+                  if syntax else one_line(text))
+        raise ConfigError(f"{where}: not a valid Zenoh configuration: {detail}") from None
+
+
+def one_line(text: str, limit: int = 300) -> str:
+    """``text`` (a Zenoh error: several lines, a Rust source location) as one short line."""
+    text = _RUST_LOCATION.sub("", text)
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
 def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
                  listen: list[str] | None = None) -> zenoh.Config:
     """The Zenoh configuration of one process of ``role`` (``router``, ``learner``,
@@ -158,10 +189,7 @@ def zenoh_config(cfg: RunConfig | ZenohSection, role: str,
     z = _section(cfg)
     check_name("role", role)
     if z.config_file:
-        try:
-            conf = zenoh.Config.from_file(z.config_file)
-        except Exception as exc:  # noqa: BLE001 (ZError: missing file or invalid JSON5)
-            raise ValueError(f"zenoh.config_file {z.config_file!r}: {exc}") from None
+        conf = _config_file(z.config_file)
     else:
         conf = zenoh.Config()
     mode = "router" if role == "router" else z.mode
@@ -203,7 +231,7 @@ def open_session(cfg: RunConfig | ZenohSection, role: str,
             z = _section(cfg)
             error = (f"{role}: cannot open a zenoh session (mode "
                      f"{'router' if role == 'router' else z.mode}, connect {z.connect}, "
-                     f"listen {listen}): {exc}")
+                     f"listen {listen}): {one_line(str(exc))}")
             if role == "router" or time.monotonic() + 1.0 > deadline:
                 raise ConnectionError(error) from None
             if time.monotonic() - last_log >= 10.0:
