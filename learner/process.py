@@ -59,6 +59,7 @@ from deploy.runtime.session import (
     open_session,
     receipts_publisher,
     role_stop_event,
+    transitions_subscriber,
     weights_publisher,
 )
 from learner import make_agent
@@ -125,8 +126,7 @@ class Learner:
         if resume:
             self._resume()
 
-        self._sub = session.declare_subscriber(self.keys.transitions_all,
-                                               zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+        self._sub = transitions_subscriber(session, self.keys, FIFO_CAPACITY)
         self._weights = weights_publisher(session, self.keys)
         self._metrics = metrics_publisher(session, self.keys, "learner")
         self._receipts = receipts_publisher(session, self.keys)

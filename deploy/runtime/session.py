@@ -40,10 +40,12 @@ batching) is off everywhere else: batching is what gives the throughput.
 from __future__ import annotations
 
 import _thread
+import collections
 import ipaddress
 import json
 import logging
 import os
+import queue
 import re
 import signal
 import socket
@@ -150,7 +152,7 @@ def _config_file(path: str) -> zenoh.Config:
     except zenoh.ZError as exc:  # invalid JSON5 or an unknown / ill-typed Zenoh key
         text = str(exc)
         # A JSON5 syntax error draws the line with a caret: keep its position and reason.
-        syntax = re.search(r"-->\s*(\d+:\d+).*?=\s*([^\n]+)", text, re.S)
+        syntax = re.search(r"-->\s*(\d+:\d+).*?=\s*([^\n]+)", text, re.DOTALL)
         detail = (f"JSON5 syntax error at line:column {syntax[1]}: {one_line(syntax[2])}"
                   if syntax else one_line(text))
         raise ConfigError(f"{where}: not a valid Zenoh configuration: {detail}") from None
@@ -292,6 +294,105 @@ def receipts_publisher(session: zenoh.Session, keys: Keys) -> zenoh.Publisher:
     return declare_publisher(session, keys.receipts, "receipts")
 
 
+UNANNOUNCED_BATCHES = 10_000
+"""Batches of senders holding no liveliness token the learner's subscriber holds at most
+(beyond, they are dropped and counted)."""
+UNANNOUNCED_BYTES = 128 * 2**20
+"""Payload bytes of such batches it holds at most."""
+
+
+class TransitionsSubscriber:
+    """The learner's ``transitions/*``: queues between Zenoh's receive thread and the
+    learner's loop (:meth:`try_recv`) that a flood cannot use to stall that thread.
+
+    One receive thread serves everything a session gets over its link (liveliness,
+    queries, keep-alives). Zenoh's own FIFO handler blocks it while the queue is full:
+    the back-pressure that holds the actors back, but also what let 20,000 junk puts on
+    ``transitions/77`` hold the learner's link for seconds (its receipts and metrics
+    stopped, an actor saw it leave).
+
+    Here a batch of an actor that holds a liveliness token (``alive/actor/<id>``) goes
+    to a small queue of ``capacity`` that waits for room (back-pressure, nothing lost,
+    as before). A batch of any other sender (a made-up id, or an actor whose token is
+    still on its way) goes, without waiting, to a second queue that holds at most
+    :data:`UNANNOUNCED_BATCHES` batches and :data:`UNANNOUNCED_BYTES`, and is drained
+    only when the first is empty: a burst is taken and validated like any batch, a
+    flood fills it and the rest is dropped (:attr:`dropped`), and the receive thread
+    never waits for either. An id's batches stay in the second queue while any of its
+    earlier ones are still there, so each actor's batches reach the learner in order.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, capacity: int) -> None:
+        self.keys, self.capacity = keys, capacity
+        self.dropped = 0  # batches of senders without a token, dropped: the queue was full
+        self._queue: queue.Queue = queue.Queue(capacity)
+        self._closed = threading.Event()
+        self._lock = threading.Lock()  # the second queue and its counts
+        self._unannounced: collections.deque[tuple[str, int, zenoh.Sample]] = (
+            collections.deque())
+        self._held: collections.Counter[str] = collections.Counter()  # id -> batches
+        self._bytes = 0
+        self._watcher = AliveWatcher(session, keys, "actor")
+        self._subscriber = session.declare_subscriber(keys.transitions_all, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
+        ident = str(sample.key_expr).rsplit("/", 1)[-1]
+        announced = ident.isdigit() and self._watcher.is_alive("actor", int(ident))
+        with self._lock:
+            second = not announced or self._held[ident] > 0  # (keeps an id's order)
+            if second:
+                size = len(sample.payload)
+                if (len(self._unannounced) >= UNANNOUNCED_BATCHES
+                        or self._bytes + size > UNANNOUNCED_BYTES):
+                    self.dropped += 1
+                    dropped = self.dropped
+                else:
+                    self._unannounced.append((ident, size, sample))
+                    self._held[ident] += 1
+                    self._bytes += size
+                    return
+        if second:
+            if dropped in (1, 10, 100) or dropped % 10_000 == 0:
+                log.warning("dropped %d transition batches of senders holding no "
+                            "liveliness token (the latest on %s): their queue was full",
+                            dropped, sample.key_expr)
+            return
+        while not self._closed.is_set():  # wait for room: back-pressure
+            try:
+                self._queue.put(sample, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def try_recv(self) -> zenoh.Sample | None:
+        """The oldest queued sample of an actor holding a token, else the oldest of the
+        others, or None when there is none."""
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            pass
+        with self._lock:
+            if not self._unannounced:
+                return None
+            ident, size, sample = self._unannounced.popleft()
+            self._held[ident] -= 1
+            if not self._held[ident]:
+                del self._held[ident]
+            self._bytes -= size
+            return sample
+
+    def undeclare(self) -> None:
+        self._closed.set()  # a callback waiting for room gives up
+        self._subscriber.undeclare()
+        self._watcher.undeclare()
+
+
+def transitions_subscriber(session: zenoh.Session, keys: Keys, capacity: int
+                           ) -> TransitionsSubscriber:
+    """The learner's :class:`TransitionsSubscriber` on ``transitions/*``."""
+    return TransitionsSubscriber(session, keys, capacity)
+
+
 def wait_for(condition: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
     """Poll ``condition`` until it holds (True) or ``timeout_s`` passes (False)."""
     deadline = time.monotonic() + timeout_s
@@ -369,6 +470,11 @@ class AliveWatcher:
         callback = self.on_join if joined else self.on_leave
         if callback is not None:
             callback(*who)  # type: ignore[misc]
+
+    def is_alive(self, role: str, ident: int | str) -> bool:
+        """Whether ``alive/<role>/<ident>`` is held now."""
+        with self._lock:
+            return (role, ident) in self._alive
 
     def members(self) -> list[tuple[str, int | str]]:
         """The ``(role, id)`` pairs alive now, sorted."""
