@@ -69,12 +69,8 @@ def check_actor_values(values: dict[str, Any]) -> str | None:
     positive int, ``policy_version`` an int >= NO_POLICY, and they agree with each
     other (no more sent, episodes or goals than steps, no more collisions than
     episodes)."""
-    for key in ACTOR_COUNTS + ("pid",):
-        if (problem := _count(values, key)) is not None:
-            return problem
-    for key in ACTOR_RATES:
-        if (problem := _rate(values, key)) is not None:
-            return problem
+    if (problem := _fields(values, ACTOR_COUNTS, ACTOR_RATES)) is not None:
+        return problem
     v = values.get("policy_version")
     if isinstance(v, bool) or not isinstance(v, int) or not NO_POLICY <= v <= INT64_MAX:
         return f"policy_version = {v!r} is not a version"
@@ -90,10 +86,16 @@ def check_actor_values(values: dict[str, Any]) -> str | None:
 def check_learner_values(values: dict[str, Any]) -> str | None:
     """What is wrong with the learner's metrics values, None if nothing (the keys the
     launcher shows or summarises; counters ints >= 0, rates finite floats >= 0)."""
-    for key in LEARNER_COUNTS + ("pid",):
+    return _fields(values, LEARNER_COUNTS, LEARNER_RATES)
+
+
+def _fields(values: dict[str, Any], counts: tuple[str, ...], rates: tuple[str, ...]
+            ) -> str | None:
+    """The first counter (or ``pid``) or rate of ``values`` that is wrong, None if none."""
+    for key in counts + ("pid",):
         if (problem := _count(values, key)) is not None:
             return problem
-    for key in LEARNER_RATES:
+    for key in rates:
         if (problem := _rate(values, key)) is not None:
             return problem
     return None

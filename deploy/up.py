@@ -21,6 +21,7 @@ import math
 import signal
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -86,21 +87,19 @@ def flag_overrides(args: argparse.Namespace) -> list[str]:
 def _listen(totals: RunTotals, session, cfg: RunConfig) -> list:
     keys = Keys(cfg.run.name)
 
-    def on_metrics(sample) -> None:
-        try:
-            m = decode_metrics(sample.payload.to_bytes())
-        except ProtocolError as exc:
-            totals.ignore("malformed", str(sample.key_expr), str(exc))
-            return
-        totals.on_metrics(m.component, m.values)
+    def decoded(decode: Callable[[bytes], Any], handle: Callable[[Any], None]):
+        """A callback that hands each valid message on and counts a malformed one."""
+        def callback(sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes())
+            except ProtocolError as exc:
+                totals.ignore("malformed", str(sample.key_expr), str(exc))
+                return
+            handle(msg)
+        return callback
 
-    def on_episode(sample) -> None:
-        try:
-            ep = decode_episode(sample.payload.to_bytes())
-        except ProtocolError as exc:
-            totals.ignore("malformed", str(sample.key_expr), str(exc))
-            return
-        totals.on_episode(ep)
+    on_metrics = decoded(decode_metrics, lambda m: totals.on_metrics(m.component, m.values))
+    on_episode = decoded(decode_episode, totals.on_episode)
 
     return [session.declare_subscriber(keys.metrics_all, on_metrics),
             session.declare_subscriber(keys.episodes_all, on_episode)]

@@ -21,16 +21,22 @@ import numpy as np
 import pytest
 import torch
 import zenoh
+from test_faults_harness import Observer, Roles, fast_config
+from test_faults_harness import valid_batch as batch
 
-from learner.checkpoint import checkpoint_counters, latest_checkpoint, load_checkpoint
+from deploy.runtime.session import (
+    free_tcp_endpoint,
+    open_session,
+    query_one,
+    transitions_publisher,
+    wait_matching,
+)
 from learner import make_agent
+from learner.checkpoint import checkpoint_counters, latest_checkpoint, load_checkpoint
 from learner.replay import ReplayBuffer
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch, decode_weights
-from deploy.runtime.session import (free_tcp_endpoint, open_session, query_one,
-                              transitions_publisher, wait_matching)
 from protocol.spaces import ACT_DIM, obs_dim
-from test_faults_harness import Observer, Roles, fast_config
 
 BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK}  # lossless session.put
 STARTUP_S = 90  # a role's first metrics, on a loaded 2-core machine
@@ -248,18 +254,6 @@ def test_router_restart_every_role_reconnects(tmp_path):
 
 # -- hostile input --------------------------------------------------------------------------
 
-def batch(actor_id: int, seq: int, n: int = 8, **override) -> TransitionBatch:
-    rng = np.random.default_rng(actor_id * 1000 + seq)
-    fields = dict(actor_id=actor_id, seq=seq, first_step=seq * n, policy_version=-1,
-                  obs=rng.random((n, 14), dtype=np.float32),
-                  action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
-                  reward=rng.standard_normal(n).astype(np.float32),
-                  next_obs=rng.random((n, 14), dtype=np.float32),
-                  terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
-    fields.update(override)
-    return TransitionBatch(**fields)
-
-
 def smuggle(msg: TransitionBatch, field: str, value: float) -> bytes:
     """``msg`` on the wire with one value of ``field`` replaced (past the sender's own
     validation, as a hostile sender would)."""
@@ -449,8 +443,9 @@ def test_hostile_input_to_the_depth_service(router, depth_weights):
 # -- supervision and actor ids ------------------------------------------------------------------
 
 def test_supervisor_backs_off_a_crash_loop_and_gives_up():
-    from deploy.supervisor import BACKOFF_S, Supervisor
     from test_faults_harness import exit_with
+
+    from deploy.supervisor import BACKOFF_S, Supervisor
 
     with Supervisor(max_restarts=3) as sup:
         child = sup.add("crasher", exit_with, 3, restart=True)

@@ -18,10 +18,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from deploy.runtime.config import RunConfig, load_config
-from protocol.keys import Keys
-from protocol.messages import ProtocolError, decode_metrics
 from deploy.runtime.session import AliveWatcher, open_session
+from protocol.keys import Keys
+from protocol.messages import ProtocolError, TransitionBatch, decode_metrics
 
 CTX = mp.get_context("spawn")
 
@@ -33,6 +35,21 @@ FAST = ["learner.warmup_steps=128", "learner.batch_size=32", "learner.broadcast_
 """Small networks, early updates, frequent weights and checkpoints, no first-update
 compile (tens of seconds when cold): a 2-core machine sees every phase of a run within
 seconds."""
+
+
+def valid_batch(actor_id: int, seq: int, n: int = 8, first_step: int | None = None,
+                stream: int = 0, **override) -> TransitionBatch:
+    """A valid batch (observations inside the env's box, small rewards)."""
+    rng = np.random.default_rng(actor_id * 1000 + seq)
+    fields = dict(actor_id=actor_id, seq=seq, stream=stream,
+                  first_step=seq * n if first_step is None else first_step,
+                  policy_version=-1, obs=rng.random((n, 14), dtype=np.float32),
+                  action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+                  reward=rng.standard_normal(n).astype(np.float32),
+                  next_obs=rng.random((n, 14), dtype=np.float32),
+                  terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
+    fields.update(override)
+    return TransitionBatch(**fields)
 
 
 def fast_config(run: str, connect: list[str], *extra: str, mode: str = "client") -> RunConfig:

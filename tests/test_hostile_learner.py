@@ -23,41 +23,33 @@ from __future__ import annotations
 
 import re
 import threading
-from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import zenoh
+from test_faults_harness import Observer, Roles, fast_config, valid_batch
 
-from learner.checkpoint import checkpoint_counters, latest_checkpoint, load_checkpoint
+from deploy.runtime.session import (
+    declare_alive,
+    open_session,
+    transitions_publisher,
+    wait_matching,
+)
 from learner import make_agent
-from learner.ingest import IngestLimits, Ingest, MAX_ACTOR_ACCOUNTS
+from learner.checkpoint import checkpoint_counters, latest_checkpoint, load_checkpoint
+from learner.ingest import MAX_ACTOR_ACCOUNTS, Ingest, IngestLimits
 from learner.replay import ReplayBuffer
 from protocol.keys import Keys
 from protocol.messages import TransitionBatch, decode_transitions
 from protocol.spaces import ACT_DIM, obs_bounds, obs_dim
-from deploy.runtime.session import declare_alive, open_session, transitions_publisher, \
-    wait_matching
-from test_faults_harness import Observer, Roles, fast_config
 
 STARTUP_S = 90  # a role's first metrics, on a loaded 2-core machine
 BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK}  # lossless session.put
 
 
-def batch(actor_id: int, seq: int, n: int = 16, first_step: int | None = None,
-          stream: int = 0, **override) -> TransitionBatch:
-    """A valid batch (observations inside the env's box, small rewards)."""
-    rng = np.random.default_rng(actor_id * 1000 + seq)
-    fields = dict(actor_id=actor_id, seq=seq, stream=stream,
-                  first_step=seq * n if first_step is None else first_step,
-                  policy_version=-1, obs=rng.random((n, 14), dtype=np.float32),
-                  action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
-                  reward=rng.standard_normal(n).astype(np.float32),
-                  next_obs=rng.random((n, 14), dtype=np.float32),
-                  terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
-    fields.update(override)
-    return TransitionBatch(**fields)
+def batch(actor_id: int, seq: int, n: int = 16, **kw) -> TransitionBatch:
+    return valid_batch(actor_id, seq, n, **kw)
 
 
 def smuggle(msg: TransitionBatch, **values: float) -> bytes:

@@ -174,13 +174,18 @@ def test_the_roles_train_over_tls_with_access_control(pki, tls_router, tmp_path)
     roles.learner(config(pki, "learner", endpoint), tmp_path / "run")
     roles.actor(config(pki, "actor", endpoint), 0)
     with Observer(config(pki, "recorder", endpoint)) as obs:  # the recorder hears all
-        obs.wait(lambda: obs.get("learner", "actor0_received", 0) > 200
-                 and obs.get("actor-0", "policy_version", -1) > 0
-                 and obs.get("actor-0", "learner_alive") is True, 90,
-                 "transitions in, weights out, liveliness through the ACL")
-        m = obs.latest["learner"]
-        assert m["transitions_rejected"] == 0 and m["actors_alive"] == 1
+        trains(obs, 0, "transitions in, weights out, liveliness through the ACL",
+               lambda: obs.get("actor-0", "learner_alive") is True)
         assert obs.get("actor-0", "weights_received") >= 1
+
+
+def trains(obs: Observer, actor_id: int, what: str, also=lambda: True) -> None:
+    """The learner takes over 200 of ``actor_id``'s transitions, rejects none, and the
+    actor acts with its weights (and ``also()`` holds)."""
+    obs.wait(lambda: obs.get("learner", f"actor{actor_id}_received", 0) > 200
+             and obs.get(f"actor-{actor_id}", "policy_version", -1) > 0 and also(), 90, what)
+    m = obs.latest["learner"]
+    assert m["transitions_rejected"] == 0 and m["actors_alive"] == 1
 
 
 def test_an_actor_certificate_writes_only_as_its_own_actor_ids(pki_ids, tls_router_ids):
@@ -227,8 +232,4 @@ def test_actors_train_over_tls_with_per_id_certificates(pki_ids, tls_router_ids,
     roles.learner(config(pki_ids, "learner", endpoint), tmp_path / "run")
     roles.actor(config(pki_ids, "actor-0-1", endpoint), 1)
     with Observer(config(pki_ids, "recorder", endpoint)) as obs:
-        obs.wait(lambda: obs.get("learner", "actor1_received", 0) > 200
-                 and obs.get("actor-1", "policy_version", -1) > 0, 90,
-                 "actor 1 training through the per-id ACL")
-        m = obs.latest["learner"]
-        assert m["transitions_rejected"] == 0 and m["actors_alive"] == 1
+        trains(obs, 1, "actor 1 training through the per-id ACL")
