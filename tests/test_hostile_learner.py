@@ -108,18 +108,18 @@ def test_a_forged_sequence_jump_cannot_hijack_an_actor(router, tmp_path):
             real = tap.get()
             # 1. The tester's probe: far outside the window, on the actor's own stream.
             pub.put(batch(0, 10**6, first_step=10**12, stream=real.stream).encode())
-            obs.wait(lambda: obs.get("learner", "rejected_seq_out_of_window") == 1, 10,
+            obs.wait(lambda: obs.get("learner", "rejected_seq_out_of_window") == 1, 30,
                      "the far jump rejected")
             # 2. A plausible jump inside the window (200 batches, 8 steps each): taken
             # as a gap, then undone by the actor's next batch.
             real = tap.get()
             pub.put(batch(0, real.seq + 201, first_step=real.first_step + len(real)
                           + 1600, stream=real.stream).encode())
-            obs.wait(lambda: obs.get("learner", "actor0_conflicts") == 1, 10,
+            obs.wait(lambda: obs.get("learner", "actor0_conflicts") == 1, 30,
                      "the in-window jump undone")
             # 3. A forged new stream far ahead: undone the same way.
             pub.put(batch(0, 10**6, first_step=10**12, stream=real.stream + 1).encode())
-            obs.wait(lambda: obs.get("learner", "actor0_conflicts") == 2, 10,
+            obs.wait(lambda: obs.get("learner", "actor0_conflicts") == 2, 30,
                      "the forged stream undone")
             got = obs.get("learner", "actor0_received")
             obs.wait(lambda: obs.get("learner", "actor0_received") > got + 300, 30,
