@@ -8,6 +8,18 @@ through ``state_dict`` for checkpoints.
 Host syncs: ``update`` never calls ``.item()``; it returns detached 0-d tensors and adds
 them to a running sum on the device. :meth:`Agent.metrics` syncs once and returns the
 means since its previous call.
+
+The update guard: an update whose losses or gradients are not all finite changes nothing
+(parameters, Adam moments and step counts, targets, log alpha stay bit for bit), adds
+nothing to the metrics and is counted in ``skipped_updates``; it still counts in
+``updates`` (an attempt: the update-to-data ratio and policy versions go by attempts).
+The check is a 0-d ``ok`` tensor on the device, so the guard costs no host sync. Each
+step is checked on what it has computed so far: the critic step on the critic loss and
+its gradients; the actor step (and alpha, Polyak) on those and the actor loss and its
+gradients, computed on the already-stepped critic. So a non-finite *actor* loss after a
+finite critic step leaves that critic step in place (undoing an Adam step is not exact
+without a copy of the critic): the update is then counted as skipped, and its critic
+Adam has stepped once more than the actor's.
 """
 
 from __future__ import annotations
@@ -15,6 +27,7 @@ from __future__ import annotations
 import copy
 import ctypes
 import ctypes.util
+import math
 import warnings
 from abc import ABC, abstractmethod
 from typing import Any
@@ -84,9 +97,11 @@ class Agent(ABC):
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.device = resolve_device(device)
         keep_freed_memory()
-        self.updates = 0
-        self._metric_sum = torch.zeros(len(self.metric_names), device=self.device)
-        self._metric_count = 0
+        self.updates = 0  # attempted updates, skipped ones included
+        # sums of each metric over the finite updates, and (last) their count
+        self._metric_sum = torch.zeros(len(self.metric_names) + 1, device=self.device)
+        self._metrics_from = 0  # self.updates at the last metrics() call
+        self._skipped = 0  # skipped updates before _metrics_from
         self._nets: dict[str, nn.Module] = {}
         self._optims: dict[str, torch.optim.Optimizer] = {}
 
@@ -129,18 +144,32 @@ class Agent(ABC):
                 "layout": self.layout, "backend": self.backend}
 
     def metrics(self) -> dict[str, float]:
-        """Means of the recorded metrics since the last call (one host sync); {} if none."""
-        if self._metric_count == 0:
+        """Means of the recorded metrics over the finite updates since the last call, and
+        ``updates_skipped`` (all so far); one host sync; {} if no update since. Where
+        every update since was skipped, only ``updates_skipped``: never a non-finite
+        value."""
+        attempted = self.updates - self._metrics_from
+        if attempted == 0:
             return {}
-        means = (self._metric_sum / self._metric_count).tolist()
+        *sums, n_ok = self._metric_sum.tolist()
         self._metric_sum.zero_()
-        self._metric_count = 0
-        return dict(zip(self.metric_names, means))
+        self._metrics_from = self.updates
+        self._skipped += attempted - round(n_ok)
+        out = {"updates_skipped": self._skipped}
+        if n_ok:
+            out.update({k: v / n_ok for k, v in zip(self.metric_names, sums)})
+        return out
+
+    @property
+    def skipped_updates(self) -> int:
+        """Updates the guard skipped (non-finite loss or gradient), all so far; syncs."""
+        return self._skipped + (self.updates - self._metrics_from
+                                - round(float(self._metric_sum[-1])))
 
     def state_dict(self) -> dict[str, Any]:
         """Networks (incl. targets), optimisers and counters; tensors and plain types only."""
         return {"algo": self.algo, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
-                "updates": self.updates,
+                "updates": self.updates, "skipped_updates": self.skipped_updates,
                 "nets": {k: m.state_dict() for k, m in self._nets.items()},
                 "optims": {k: o.state_dict() for k, o in self._optims.items()},
                 "extra": self._extra_state()}
@@ -161,7 +190,9 @@ class Agent(ABC):
             for g, h in zip(o.param_groups, kept):
                 g.update(h)
         self._load_extra_state(state["extra"])
-        self.updates = int(state["updates"])
+        self.updates = self._metrics_from = int(state["updates"])
+        self._skipped = int(state.get("skipped_updates", 0))  # older checkpoints: none
+        self._metric_sum.zero_()
 
     # -- helpers for subclasses ---------------------------------------------------------
 
@@ -171,14 +202,17 @@ class Agent(ABC):
     def _load_extra_state(self, state: dict[str, Any]) -> None:
         pass
 
-    def _record(self, values: list[torch.Tensor] | torch.Tensor) -> dict[str, torch.Tensor]:
-        """Add one update's metrics (0-d tensors, or already stacked) to the running sum."""
-        stacked = (values.detach().float() if isinstance(values, torch.Tensor)
-                   else torch.stack([v.detach().float() for v in values]))
-        self._metric_sum += stacked
-        self._metric_count += 1
+    def _record(self, values: list[torch.Tensor], ok: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Add one update's metrics (0-d tensors) to the running sum where ``ok``; returns
+        them, zeros for a skipped update."""
+        stacked = torch.stack([v.detach().float() for v in values] + [ok.float()])
+        return self._record_row(torch.where(ok, stacked, 0.0))
+
+    def _record_row(self, row: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Add ``row`` (the metrics, zeros where skipped, then ``ok`` as 0. / 1.)."""
+        self._metric_sum += row
         self.updates += 1
-        return dict(zip(self.metric_names, stacked.unbind()))
+        return dict(zip(self.metric_names, row.unbind()))
 
     def _obs_tensor(self, obs: np.ndarray) -> tuple[torch.Tensor, bool]:
         x = np.asarray(obs, dtype=np.float32)
@@ -197,6 +231,22 @@ def make_adam(params: list[torch.Tensor], lr: float) -> torch.optim.Adam:
     """Adam (bias-corrected, no weight decay), fused: one kernel for all of ``params``
     per step."""
     return torch.optim.Adam(params, lr=lr, betas=ADAM_BETAS, eps=ADAM_EPS, fused=True)
+
+
+def grads_finite(loss: torch.Tensor, opt: torch.optim.Optimizer) -> torch.Tensor:
+    """0-d bool: ``loss`` and the gradients of ``opt``'s parameters are all finite (the
+    max-norm keeps inf and NaN and cannot overflow)."""
+    grads = [p.grad for p in opt.param_groups[0]["params"]]
+    return torch.isfinite(torch.stack([loss.detach(), *torch._foreach_norm(grads, math.inf)])
+                          ).all()
+
+
+def guarded_step(opt: torch.optim.Optimizer, ok: torch.Tensor) -> None:
+    """``opt.step()`` unless ``ok`` is False, decided on the device: fused Adam takes
+    GradScaler's ``found_inf`` and then leaves parameters, moments and step count as
+    they were."""
+    opt.found_inf = (~ok).float()
+    opt.step()
 
 
 def frozen_copy(module: nn.Module) -> nn.Module:

@@ -21,7 +21,6 @@ runs the autograd update instead.
 from __future__ import annotations
 
 import logging
-import math
 import time
 import warnings
 from collections.abc import Callable
@@ -66,28 +65,51 @@ def moments(opt: torch.optim.Optimizer) -> list[Tensors]:
     return [{"exp_avg": s["exp_avg"], "exp_avg_sq": s["exp_avg_sq"]} for s in adam_state(opt)]
 
 
+def finite(loss: torch.Tensor, grads: Tensors) -> torch.Tensor:
+    """0-d bool: ``loss`` and every gradient are finite (the update guard)."""
+    ok = torch.isfinite(loss)
+    for g in grads.values():
+        ok = ok & torch.isfinite(g).all()
+    return ok
+
+
 def adam_(params: Tensors, grads: Tensors, states: list[Tensors], lr: torch.Tensor,
-          bias: torch.Tensor) -> None:
-    """``torch.optim.Adam``'s step, in place; ``bias`` = ``(1 - beta1^t, sqrt(1 - beta2^t))``
-    for this step ``t``, computed on the host (inductor would recompute the powers in
+          bias: torch.Tensor, ok: torch.Tensor) -> None:
+    """``torch.optim.Adam``'s step, in place, where ``ok`` (else parameters and moments
+    keep their values, bit for bit); ``bias`` = ``(1 - beta1^t, sqrt(1 - beta2^t))`` for
+    this step ``t``, computed outside the graph (inductor would recompute the powers in
     every iteration of its vectorised loops)."""
     beta1, beta2 = ADAM_BETAS
     for (name, p), s in zip(params.items(), states):
         g = grads[name]
-        s["exp_avg"].lerp_(g, 1.0 - beta1)
-        s["exp_avg_sq"].mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-        p.sub_(s["exp_avg"] / (s["exp_avg_sq"].sqrt() / bias[1] + ADAM_EPS) * (lr / bias[0]))
+        m = s["exp_avg"].lerp(g, 1.0 - beta1)
+        v = (s["exp_avg_sq"] * beta2).addcmul_(g, g, value=1.0 - beta2)
+        new_p = p - m / (v.sqrt() / bias[1] + ADAM_EPS) * (lr / bias[0])
+        s["exp_avg"].copy_(torch.where(ok, m, s["exp_avg"]))
+        s["exp_avg_sq"].copy_(torch.where(ok, v, s["exp_avg_sq"]))
+        p.copy_(torch.where(ok, new_p, p))
+
+
+def polyak_(targets: list[torch.Tensor], sources: list[torch.Tensor], tau: torch.Tensor,
+            ok: torch.Tensor) -> None:
+    """``target <- lerp(target, source, tau)`` in place, where ``ok``."""
+    for t, src in zip(targets, sources):
+        t.copy_(torch.where(ok, t.lerp(src, tau), t))
 
 
 def sac_update(actor: nn.Module, critic: nn.Module, p: dict[str, Any],
                opt: dict[str, list[Tensors]], batch: Tensors, eps: tuple[torch.Tensor, ...],
-               bias: torch.Tensor, c: torch.Tensor, autotune: bool) -> torch.Tensor:
+               bias: torch.Tensor, c: torch.Tensor, autotune: bool
+               ) -> tuple[torch.Tensor, torch.Tensor]:
     """One SAC update on the tensors ``p`` (``actor``, ``critic``, ``critic_target``
     parameter dicts and ``log_alpha``) and Adam states ``opt``, in place; the steps of
     :meth:`learner.sac.SAC.update`. ``eps``: the standard normal draws ``(B, act_dim)``
     for ``a'`` and ``a~``. ``c``: gamma, tau, target_entropy and the critic, actor and
-    alpha learning rates, as a tensor (one graph for all values). Returns the metrics,
-    stacked ``(6,)``."""
+    alpha learning rates, as a tensor (one graph for all values). ``bias``: the critic's
+    (row 0) and the actor's and alpha's (row 1) Adam bias corrections. Returns the metrics
+    (zeros where skipped) and ``ok`` stacked ``(7,)``, and the critic's ``ok`` (0. / 1.):
+    the guard of :mod:`learner.agent`, where a step whose losses or gradients so far are
+    not finite changes nothing."""
     gamma, tau, target_entropy, lr_critic, lr_actor, lr_alpha = c.unbind()
     obs, action, reward = batch["obs"], batch["action"], batch["reward"]
     next_obs, done = batch["next_obs"], batch["terminated"].to(torch.float32)
@@ -104,7 +126,8 @@ def sac_update(actor: nn.Module, critic: nn.Module, p: dict[str, Any],
         return loss, (loss.detach(), q.detach().mean())
 
     grads, (loss_q, q_mean) = grad(critic_loss, has_aux=True)(p["critic"])  # 2. critic
-    adam_(p["critic"], grads, opt["critic"], lr_critic, bias)
+    ok_q = finite(loss_q, grads)
+    adam_(p["critic"], grads, opt["critic"], lr_critic, bias[0], ok_q)
 
     def actor_loss(a_params: Tensors) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
         action_pi, logp = functional_call(actor, a_params, (obs, eps[1]))
@@ -113,7 +136,8 @@ def sac_update(actor: nn.Module, critic: nn.Module, p: dict[str, Any],
         return loss, (loss.detach(), logp.detach())
 
     grads, (loss_pi, logp) = grad(actor_loss, has_aux=True)(p["actor"])  # 3. actor
-    adam_(p["actor"], grads, opt["actor"], lr_actor, bias)
+    ok = ok_q & finite(loss_pi, grads)
+    adam_(p["actor"], grads, opt["actor"], lr_actor, bias[1], ok)
 
     loss_alpha = torch.zeros_like(alpha)
     if autotune:  # 4. temperature
@@ -121,21 +145,22 @@ def sac_update(actor: nn.Module, critic: nn.Module, p: dict[str, Any],
             return -(log_alpha * (logp + target_entropy)).mean()
 
         g, loss_alpha = grad_and_value(alpha_loss)(p["log_alpha"])
-        adam_({"log_alpha": p["log_alpha"]}, {"log_alpha": g}, opt["alpha"], lr_alpha, bias)
+        adam_({"log_alpha": p["log_alpha"]}, {"log_alpha": g}, opt["alpha"], lr_alpha,
+              bias[1], ok)
 
     with torch.no_grad():  # 5. Polyak
-        torch._foreach_lerp_(list(p["critic_target"].values()), list(p["critic"].values()),
-                             tau)
-    return torch.stack([loss_q, loss_pi, alpha, loss_alpha, q_mean, -logp.mean()])
+        polyak_(list(p["critic_target"].values()), list(p["critic"].values()), tau, ok)
+    stats = torch.stack([loss_q, loss_pi, alpha, loss_alpha, q_mean, -logp.mean()])
+    return torch.cat([torch.where(ok, stats, 0.0), ok.float()[None]]), ok_q.float()
 
 
 def ddpg_update(actor: nn.Module, critic: nn.Module, p: dict[str, Tensors],
                 opt: dict[str, list[Tensors]], batch: Tensors, bias: torch.Tensor,
-                c: tuple) -> torch.Tensor:
+                c: tuple) -> tuple[torch.Tensor, torch.Tensor]:
     """One DDPG update on the parameter dicts ``p`` (``actor``, ``actor_target``,
     ``critic``, ``critic_target``) and Adam states ``opt``, in place; the steps of
     :meth:`learner.ddpg.DDPG.update`. ``c``: gamma, tau and the two learning rates.
-    Returns the metrics, stacked ``(3,)``."""
+    ``bias`` and the returns: as for :func:`sac_update` (metrics ``(3,)`` and ``ok``)."""
     gamma, tau, lr_critic, lr_actor = c
     obs, action, reward = batch["obs"], batch["action"], batch["reward"]
     next_obs, done = batch["next_obs"], batch["terminated"].to(torch.float32)
@@ -151,19 +176,22 @@ def ddpg_update(actor: nn.Module, critic: nn.Module, p: dict[str, Tensors],
         return loss, (loss.detach(), q.detach().mean())
 
     grads, (loss_q, q_mean) = grad(critic_loss, has_aux=True)(p["critic"])  # 2. critic
-    adam_(p["critic"], grads, opt["critic"], lr_critic, bias)
+    ok_q = finite(loss_q, grads)
+    adam_(p["critic"], grads, opt["critic"], lr_critic, bias[0], ok_q)
 
     def actor_loss(a_params: Tensors) -> torch.Tensor:
         mu = functional_call(actor, a_params, (obs,))
         return -functional_call(critic, p["critic"], (obs, mu))[0].mean()  # updated
 
     grads, loss_mu = grad_and_value(actor_loss)(p["actor"])  # 3. actor
-    adam_(p["actor"], grads, opt["actor"], lr_actor, bias)
+    ok = ok_q & finite(loss_mu, grads)
+    adam_(p["actor"], grads, opt["actor"], lr_actor, bias[1], ok)
 
     with torch.no_grad():  # 4. Polyak
-        torch._foreach_lerp_(list(p["critic_target"].values()) + list(p["actor_target"].values()),
-                             list(p["critic"].values()) + list(p["actor"].values()), tau)
-    return torch.stack([loss_q, loss_mu, q_mean])
+        polyak_(list(p["critic_target"].values()) + list(p["actor_target"].values()),
+                list(p["critic"].values()) + list(p["actor"].values()), tau, ok)
+    stats = torch.stack([loss_q, loss_mu, q_mean])
+    return torch.cat([torch.where(ok, stats, 0.0), ok.float()[None]]), ok_q.float()
 
 
 _GRAPHS = {fn: torch.compile(fn, fullgraph=True, dynamic=False)
@@ -185,15 +213,19 @@ class _Compiled:
     updates: int
     device: torch.device
     _optims: dict[str, torch.optim.Optimizer]
+    _betas: torch.Tensor  # (1, 2) float64: Adam's beta1, beta2, on the device
 
-    def _run(self, fn: Callable[..., torch.Tensor], *args: Any) -> torch.Tensor | None:
-        """``fn``'s compiled graph on ``args``, then every Adam's step count + 1; None
-        where compiling failed (after a warning), and from then on."""
+    def _run(self, fn: Callable[..., tuple[torch.Tensor, torch.Tensor]], *args: Any
+             ) -> torch.Tensor | None:
+        """``fn``'s compiled graph on ``args``, then the step count of each Adam that
+        stepped + 1 (the critic's by its ``ok``, the others' by the update's); the
+        metrics row for :meth:`~learner.agent.Agent._record_row`, or None where
+        compiling failed (after a warning), and from then on."""
         if self._broken:
             return None
         t0 = time.perf_counter()
         try:
-            out = _GRAPHS[fn](*args)
+            row, ok_q = _GRAPHS[fn](*args)
         except torch._dynamo.exc.BackendCompilerFailed as exc:
             reason = str(exc).strip().splitlines()[0]
             warnings.warn(f"learner.backend = compiled: torch.compile failed ({reason}); "
@@ -204,15 +236,20 @@ class _Compiled:
             self.compile_s = time.perf_counter() - t0
             log.info("%s: the first update (compiling its graph) took %.1f s", fn.__name__,
                      self.compile_s)
-        torch._foreach_add_([s["step"] for o in self._optims.values() for s in o.state.values()],
-                            1.0)
-        return out
+        for k, o in self._optims.items():
+            torch._foreach_add_([s["step"] for s in o.state.values()],
+                                ok_q if k == "critic" else row[-1])
+        return row
 
     def _bias(self) -> torch.Tensor:
-        t = self.updates + 1  # every Adam of the agent has stepped once per update
-        beta1, beta2 = ADAM_BETAS
-        return torch.tensor([1.0 - beta1 ** t, math.sqrt(1.0 - beta2 ** t)],
-                            device=self.device)
+        """``(1 - beta1^t, sqrt(1 - beta2^t))`` for the critic's (row 0) and the actor's
+        (row 1; alpha's Adam steps with it) next step ``t``, from their step counts on the
+        device (a skipped step does not count; no host sync), in float64 like the host's
+        powers fused Adam takes."""
+        steps = torch.stack([adam_state(self._optims[k])[0]["step"] for k in ("critic", "actor")])
+        bias = 1.0 - self._betas ** (steps.double() + 1.0)[:, None]
+        bias[:, 1].sqrt_()
+        return bias.float()
 
 
 class CompiledSAC(_Compiled, SAC):
@@ -226,6 +263,7 @@ class CompiledSAC(_Compiled, SAC):
                         "log_alpha": self.log_alpha.detach()}
         self._consts = torch.tensor([cfg.gamma, cfg.tau, cfg.target_entropy, cfg.lr_critic,
                                      cfg.lr_actor, cfg.lr_alpha], device=self.device)
+        self._betas = torch.tensor([ADAM_BETAS], dtype=torch.float64, device=self.device)
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         n = batch["obs"].shape[0]
@@ -234,7 +272,7 @@ class CompiledSAC(_Compiled, SAC):
         opt = {k: moments(o) for k, o in self._optims.items()}
         stats = self._run(sac_update, self.actor, self.critic, self._params, opt, batch, eps,
                           self._bias(), self._consts, self.autotune)
-        return SAC.update(self, batch) if stats is None else self._record(stats)
+        return SAC.update(self, batch) if stats is None else self._record_row(stats)
 
 
 class CompiledDDPG(_Compiled, DDPG):
@@ -246,9 +284,10 @@ class CompiledDDPG(_Compiled, DDPG):
         self._params = {k: _tensors(m) for k, m in self._nets.items()}
         self._consts = torch.tensor([cfg.gamma, cfg.tau, cfg.lr_critic, cfg.lr_actor],
                                     device=self.device)
+        self._betas = torch.tensor([ADAM_BETAS], dtype=torch.float64, device=self.device)
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         opt = {k: moments(o) for k, o in self._optims.items()}
         stats = self._run(ddpg_update, self.actor, self.critic, self._params, opt, batch,
                           self._bias(), self._consts)
-        return DDPG.update(self, batch) if stats is None else self._record(stats)
+        return DDPG.update(self, batch) if stats is None else self._record_row(stats)

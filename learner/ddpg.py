@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from learner.agent import Agent, frozen_copy, make_adam
+from learner.agent import Agent, frozen_copy, grads_finite, guarded_step, make_adam
 from learner.networks import Critic, DeterministicActor
 from deploy.runtime.config import DDPGSection
 from protocol.policy import ActionNoise, ExportedPolicy
@@ -76,20 +76,22 @@ class DDPG(Agent):
         critic_loss = (q - target).square().mean()
         self.critic_opt.zero_grad()
         critic_loss.backward()
-        self.critic_opt.step()
+        ok = grads_finite(critic_loss, self.critic_opt)  # the guard: learner.agent
+        guarded_step(self.critic_opt, ok)
 
         # 3. the actor maximises the updated critic's Q
         actor_loss = -self.critic(obs, self.actor(obs))[0].mean()
         self.actor_opt.zero_grad()
         actor_loss.backward(inputs=list(self.actor.parameters()))  # not the critic's
-        self.actor_opt.step()
+        ok = ok & grads_finite(actor_loss, self.actor_opt)
+        guarded_step(self.actor_opt, ok)
 
-        # 4. both targets trail their networks
+        # 4. both targets trail their networks (weight 0: unchanged, bit for bit)
         with torch.no_grad():
             torch._foreach_lerp_(
                 list(self.critic_target.parameters()) + list(self.actor_target.parameters()),
-                list(self.critic.parameters()) + list(self.actor.parameters()), self.tau)
-        return self._record([critic_loss, actor_loss, q.mean()])
+                list(self.critic.parameters()) + list(self.actor.parameters()), self.tau * ok)
+        return self._record([critic_loss, actor_loss, q.mean()], ok)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:

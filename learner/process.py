@@ -350,6 +350,7 @@ class Learner:
             "actors_alive": len(self._watcher.members()), "final": final,
             "incarnation": self.incarnation, "pid": os.getpid(),
             "resumed_updates": self.resumed_updates,
+            "updates_skipped": self.agent.skipped_updates,  # non-finite: learner.agent
             **self.ingest.metrics()}
         values.update(self.agent.metrics())
         return values

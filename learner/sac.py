@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from learner.agent import Agent, frozen_copy, make_adam
+from learner.agent import Agent, frozen_copy, grads_finite, guarded_step, make_adam
 from learner.networks import Critic, SquashedGaussianActor
 from deploy.runtime.config import SACSection
 from protocol.policy import ExportedPolicy
@@ -86,29 +86,32 @@ class SAC(Agent):
         critic_loss = 0.5 * (q - target).square().mean(1).sum()
         self.critic_opt.zero_grad()
         critic_loss.backward()
-        self.critic_opt.step()
+        ok = grads_finite(critic_loss, self.critic_opt)  # the guard: learner.agent
+        guarded_step(self.critic_opt, ok)
 
         # 3. the actor maximises the updated critics' min Q plus the entropy bonus
         action_pi, logp = self.actor(obs)
         actor_loss = (alpha * logp - self.critic(obs, action_pi).amin(0)).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward(inputs=list(self.actor.parameters()))  # not the critic's
-        self.actor_opt.step()
+        ok = ok & grads_finite(actor_loss, self.actor_opt)
+        guarded_step(self.actor_opt, ok)
 
-        # 4. the temperature moves the policy's entropy toward target_entropy
+        # 4. the temperature moves the policy's entropy toward target_entropy (a finite
+        # actor loss means finite log pi, so a finite alpha loss and gradient)
         alpha_loss = self._zero
         if self.alpha_opt is not None:
             alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
             self.alpha_opt.zero_grad()
             alpha_loss.backward()
-            self.alpha_opt.step()
+            guarded_step(self.alpha_opt, ok)
 
-        # 5. the target critics trail the critics
+        # 5. the target critics trail the critics (weight 0: unchanged, bit for bit)
         with torch.no_grad():
             torch._foreach_lerp_(list(self.critic_target.parameters()),
-                                 list(self.critic.parameters()), self.tau)
+                                 list(self.critic.parameters()), self.tau * ok)
         return self._record([critic_loss, actor_loss, alpha, alpha_loss, q.mean(),
-                             -logp.detach().mean()])
+                             -logp.detach().mean()], ok)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:

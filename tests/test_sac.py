@@ -269,7 +269,7 @@ def test_metrics_are_means_since_the_last_call_and_update_does_not_sync(backend)
     steps = [agent.update(make_batch(i)) for i in range(3)]
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for s in steps for v in s.values())
     m = agent.metrics()
-    assert set(m) == set(SAC.metric_names)
+    assert set(m) == {*SAC.metric_names, "updates_skipped"} and m["updates_skipped"] == 0
     assert m["critic_loss"] == pytest.approx(np.mean([s["critic_loss"].item() for s in steps]),
                                              rel=1e-5)
     assert agent.metrics() == {}
