@@ -313,7 +313,7 @@ def test_without_a_cxx_compiler_it_warns_and_falls_back_to_autograd(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "torch.compile failed (InvalidCxxCompiler" in out.stderr
     assert "using the autograd update" in out.stderr
-    assert f"updates 2 {sorted(SAC.metric_names)}" in out.stdout
+    assert f"updates 2 {sorted([*SAC.metric_names, 'updates_skipped'])}" in out.stdout
     assert "adam steps {2}" in out.stdout
 
 
