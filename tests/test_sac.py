@@ -269,7 +269,7 @@ def test_metrics_are_means_since_the_last_call_and_update_does_not_sync(backend)
     steps = [agent.update(make_batch(i)) for i in range(3)]
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for s in steps for v in s.values())
     m = agent.metrics()
-    assert set(m) == set(SAC.metric_names)
+    assert set(m) == {*SAC.metric_names, "updates_skipped"} and m["updates_skipped"] == 0
     assert m["critic_loss"] == pytest.approx(np.mean([s["critic_loss"].item() for s in steps]),
                                              rel=1e-5)
     assert agent.metrics() == {}
@@ -313,7 +313,7 @@ def test_without_a_cxx_compiler_it_warns_and_falls_back_to_autograd(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "torch.compile failed (InvalidCxxCompiler" in out.stderr
     assert "using the autograd update" in out.stderr
-    assert f"updates 2 {sorted(SAC.metric_names)}" in out.stdout
+    assert f"updates 2 {sorted([*SAC.metric_names, 'updates_skipped'])}" in out.stdout
     assert "adam steps {2}" in out.stdout
 
 
