@@ -214,6 +214,12 @@ class Message:
         return pack(self.to_wire())
 
     @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview,
+               max_bytes: int = MAX_PAYLOAD_BYTES) -> Self:
+        """A message of this type from its payload (any other type is a ProtocolError)."""
+        return _decode_as(cls, payload, max_bytes)
+
+    @classmethod
     def _field_from_wire(cls, name: str, value: Any) -> Any:
         """A non-array field from the wire (subclasses decode nested arrays here)."""
         return value
@@ -619,46 +625,13 @@ def _decode_as(cls: type[M], payload: bytes | bytearray | memoryview, max_bytes:
     return cls.from_wire(wire)
 
 
-def decode_transitions(payload: bytes | bytearray | memoryview,
-                       max_bytes: int = MAX_PAYLOAD_BYTES) -> TransitionBatch:
-    """A :class:`TransitionBatch` (any other message type is a ProtocolError)."""
-    return _decode_as(TransitionBatch, payload, max_bytes)
-
-
-def decode_weights(payload: bytes | bytearray | memoryview,
-                   max_bytes: int = MAX_PAYLOAD_BYTES) -> PolicyWeights:
-    """A :class:`PolicyWeights` (any other message type is a ProtocolError)."""
-    return _decode_as(PolicyWeights, payload, max_bytes)
-
-
-def decode_episode(payload: bytes | bytearray | memoryview,
-                   max_bytes: int = MAX_PAYLOAD_BYTES) -> EpisodeStats:
-    """An :class:`EpisodeStats` (any other message type is a ProtocolError)."""
-    return _decode_as(EpisodeStats, payload, max_bytes)
-
-
-def decode_receipts(payload: bytes | bytearray | memoryview,
-                    max_bytes: int = MAX_PAYLOAD_BYTES) -> Receipts:
-    """A :class:`Receipts` (any other message type is a ProtocolError)."""
-    return _decode_as(Receipts, payload, max_bytes)
-
-
-def decode_metrics(payload: bytes | bytearray | memoryview,
-                   max_bytes: int = MAX_PAYLOAD_BYTES) -> Metrics:
-    """A :class:`Metrics` (any other message type is a ProtocolError)."""
-    return _decode_as(Metrics, payload, max_bytes)
-
-
-def decode_depth_request(payload: bytes | bytearray | memoryview,
-                         max_bytes: int = MAX_PAYLOAD_BYTES) -> DepthRequest:
-    """A :class:`DepthRequest` (any other message type is a ProtocolError)."""
-    return _decode_as(DepthRequest, payload, max_bytes)
-
-
-def decode_depth_reply(payload: bytes | bytearray | memoryview,
-                       max_bytes: int = MAX_PAYLOAD_BYTES) -> DepthReply:
-    """A :class:`DepthReply` (any other message type is a ProtocolError)."""
-    return _decode_as(DepthReply, payload, max_bytes)
+decode_transitions = TransitionBatch.decode
+decode_weights = PolicyWeights.decode
+decode_episode = EpisodeStats.decode
+decode_receipts = Receipts.decode
+decode_metrics = Metrics.decode
+decode_depth_request = DepthRequest.decode
+decode_depth_reply = DepthReply.decode
 
 
 __all__ = [

@@ -30,6 +30,7 @@ import pytest
 import zenoh
 from test_faults_harness import Observer, Roles, fast_config, valid_batch
 
+from deploy.runtime.config import RunConfig
 from deploy.runtime.session import (
     declare_alive,
     open_session,
@@ -92,9 +93,14 @@ def per_actor(m: dict, name: str) -> dict[int, int]:
             if re.fullmatch(rf"actor\d+_{name}", k)}
 
 
+def run_config(router: str, run: str) -> tuple[RunConfig, Keys]:
+    """A fault-test run named ``run`` on ``router``, and its keys."""
+    cfg = fast_config(run, [router])
+    return cfg, Keys(cfg.run.name)
+
+
 def test_a_forged_sequence_jump_cannot_hijack_an_actor(router, tmp_path):
-    cfg = fast_config("h-seq", [router])
-    keys = Keys(cfg.run.name)
+    cfg, keys = run_config(router, "h-seq")
     with Roles() as roles, Observer(cfg) as obs:
         roles.learner(cfg, tmp_path / "run")
         roles.actor(cfg, 0)
@@ -138,8 +144,7 @@ def test_a_forged_sequence_jump_cannot_hijack_an_actor(router, tmp_path):
 
 def test_finite_extremes_never_reach_the_replay_buffer(router, tmp_path):
     run_dir = tmp_path / "run"
-    cfg = fast_config("h-values", [router])
-    keys = Keys(cfg.run.name)
+    cfg, keys = run_config(router, "h-values")
     with Roles() as roles, Observer(cfg) as obs:
         learner = roles.learner(cfg, run_dir)
         roles.actor(cfg, 0)
@@ -190,8 +195,7 @@ def test_finite_extremes_never_reach_the_replay_buffer(router, tmp_path):
 
 def test_made_up_ids_cannot_exhaust_the_accounts(router, tmp_path):
     run_dir = tmp_path / "run"
-    cfg = fast_config("h-ids", [router])
-    keys = Keys(cfg.run.name)
+    cfg, keys = run_config(router, "h-ids")
     with Roles() as roles, Observer(cfg) as obs:
         learner = roles.learner(cfg, run_dir)
         obs.wait(lambda: obs.alive("learner") == [0], STARTUP_S, "the learner")

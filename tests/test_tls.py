@@ -8,9 +8,11 @@ actor can write as another; the roles train with exactly the rights they are giv
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -125,19 +127,30 @@ def test_a_client_without_our_certificate_cannot_connect(pki, tls_router, tmp_pa
     session.close()
 
 
+@contextlib.contextmanager
+def sessions_of(pki: Path, endpoint: str, roles: dict[str, str]) -> Iterator[dict]:
+    """A session per name, each with its role's certificate; all closed afterwards."""
+    sessions = {name: open_session(config(pki, role, endpoint), role)
+                for name, role in roles.items()}
+    try:
+        yield sessions
+    finally:
+        for s in sessions.values():
+            s.close()
+
+
 def test_an_actor_certificate_cannot_pose_as_the_learner(pki, tls_router):
     endpoint, _ = tls_router
     run = "zenav/tls"
-    sessions = {name: open_session(config(pki, role, endpoint), role) for name, role in (
-        ("learner", "learner"), ("real", "learner"), ("actor", "actor"),
-        ("other_actor", "actor"), ("recorder", "recorder"))}
     heard: dict[str, list[bytes]] = {"learner": [], "other_actor": [], "recorder": []}
 
     def listen(name: str, key: str) -> None:
         sessions[name].declare_subscriber(f"{run}/{key}", lambda s: heard[name].append(
             s.payload.to_bytes()))
 
-    try:
+    with sessions_of(pki, endpoint, {"learner": "learner", "real": "learner",
+                                     "actor": "actor", "other_actor": "actor",
+                                     "recorder": "recorder"}) as sessions:
         listen("learner", "weights")
         listen("learner", "transitions/*")
         listen("other_actor", "weights")
@@ -164,9 +177,6 @@ def test_an_actor_certificate_cannot_pose_as_the_learner(pki, tls_router):
         time.sleep(0.5)
         replies = list(sessions["other_actor"].get(f"{run}/weights/latest", timeout=1.0))
         assert [r.ok for r in replies if r.ok is not None] == []
-    finally:
-        for s in sessions.values():
-            s.close()
 
 
 def test_the_roles_train_over_tls_with_access_control(pki, tls_router, tmp_path):
@@ -195,11 +205,10 @@ def test_an_actor_certificate_writes_only_as_its_own_actor_ids(pki_ids, tls_rout
     run = "zenav/tls"
     assert sorted(p.name for p in pki_ids.glob("actor*.pem")) == [
         "actor-0-1-key.pem", "actor-0-1.pem", "actor-5-key.pem", "actor-5.pem"]
-    sessions = {role: open_session(config(pki_ids, role, endpoint), role)
-                for role in ("learner", "actor-0-1", "actor-5", "recorder")}
     heard: list[str] = []
     tokens: list[str] = []
-    try:
+    roles = ("learner", "actor-0-1", "actor-5", "recorder")
+    with sessions_of(pki_ids, endpoint, {r: r for r in roles}) as sessions:
         sessions["recorder"].declare_subscriber(f"{run}/**", lambda s: heard.append(
             str(s.key_expr)))
         sessions["learner"].liveliness().declare_subscriber(
@@ -222,9 +231,6 @@ def test_an_actor_certificate_writes_only_as_its_own_actor_ids(pki_ids, tls_rout
         assert sorted(heard) == expected
         assert tokens == [f"{run}/alive/actor/1"]
         assert len(kept) == 2
-    finally:
-        for s in sessions.values():
-            s.close()
 
 
 def test_actors_train_over_tls_with_per_id_certificates(pki_ids, tls_router_ids, tmp_path):
