@@ -256,10 +256,16 @@ class Learner:
         return max(lc.warmup_steps, lc.batch_size, 1)
 
     def owed_updates(self) -> int:
+        """Updates the update-to-data ratio asks for and not yet done. Rows of a batch
+        another sender forged on an actor's id (``conflicting``) are in the buffer but owe
+        nothing: the actors' credit never covered them, so the bound holds through them."""
         lc = self.cfg.learner
         if len(self.buffer) < self._warmup_target():
             return 0
-        allowed = int(lc.utd_ratio * (self.buffer.total_added - lc.warmup_steps))
+        ingest = self.ingest
+        forged = ingest.retired.conflicting + sum(a.conflicting
+                                                  for a in ingest.accounts.values())
+        allowed = int(lc.utd_ratio * (self.buffer.total_added - forged - lc.warmup_steps))
         return max(0, allowed - self.agent.updates)
 
     def headroom(self) -> int:
