@@ -50,24 +50,15 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 import numpy as np
 
+import actors  # noqa: F401  (registers zenav/Nav-v0)
+from actors.depth_client import DepthServiceClient, DepthServiceStopped
 from actors.outbox import Outbox
 from actors.throttle import Throttle
-from deploy.runtime.config import RunConfig
+from deploy.runtime.config import RunConfig, config_from_toml
 from deploy.runtime.policy_spec import spec_mismatch
-from protocol.keys import Keys
-from protocol.messages import (
-    NO_POLICY,
-    DepthRequest,
-    EpisodeStats,
-    Metrics,
-    ProtocolError,
-    TransitionBatch,
-    decode_receipts,
-    decode_weights,
-)
-from protocol.policy import ExportedPolicy, PolicyError
 from deploy.runtime.session import (
     ROUTER_WAIT_S,
     AliveWatcher,
@@ -80,6 +71,18 @@ from deploy.runtime.session import (
     role_stop_event,
     transitions_publisher,
 )
+from protocol.keys import Keys
+from protocol.messages import (
+    NO_POLICY,
+    DepthRequest,
+    EpisodeStats,
+    Metrics,
+    ProtocolError,
+    TransitionBatch,
+    decode_receipts,
+    decode_weights,
+)
+from protocol.policy import ExportedPolicy, PolicyError
 
 log = logging.getLogger("zenav.actor")
 
@@ -169,10 +172,6 @@ class Actor:
                  stop: threading.Event | None = None) -> None:
         """``stop`` also ends a wait for the depth service (camera mode); pass the same
         event to :meth:`run`."""
-        import gymnasium as gym
-
-        import actors  # noqa: F401  (registers zenav/Nav-v0)
-
         self.cfg, self.id, self.session = cfg, actor_id, session
         self.stop = stop if stop is not None else threading.Event()
         self.keys = Keys(cfg.run.name)
@@ -226,8 +225,6 @@ class Actor:
 
     def _depth_backend(self):
         if self.cfg.env.obs == "camera" and self.cfg.camera.depth_backend == "service":
-            from actors.depth_client import DepthServiceClient, DepthServiceStopped
-
             self.depth = DepthServiceClient(self.session, self.cfg, self.id, stop=self.stop)
             self._stopped_errors = (DepthServiceStopped,)
             return self.depth
@@ -584,8 +581,6 @@ def run_actor(config_toml: str, actor_id: int, max_steps: int | None = None,
     Under ``zenav up`` SIGINT is ignored (the launcher stops children with SIGTERM so
     they flush their last batch); ``zenav actors`` alone stops on Ctrl-C too.
     """
-    from deploy.runtime.config import config_from_toml
-
     limit_threads(1)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = config_from_toml(config_toml)

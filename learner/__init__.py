@@ -19,6 +19,8 @@ def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | None = 
     """The agent ``cfg.learner.algo`` names, computing its updates the way
     ``cfg.learner.backend`` names, built from its config section, on ``device`` (default
     ``cfg.learner.device``)."""
+    # here, not at the top: `import learner` (the replay buffer, checkpoints) must not
+    # import torch.compile's machinery or the backends until an agent is made
     from learner.compiled import CompiledDDPG, CompiledSAC
     from learner.ddpg import DDPG
     from learner.sac import SAC

@@ -31,9 +31,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from deploy.runtime.config import ConfigError, RunConfig, apply_table
+from learner import make_agent
 from learner.agent import Agent
 from learner.replay import ReplayBuffer, ReplayError
-from deploy.runtime.config import RunConfig
 from protocol.policy import ExportedPolicy
 
 FORMAT = "zenav-checkpoint/1"
@@ -265,9 +266,6 @@ def policy_from_checkpoint(path: str | Path) -> tuple[ExportedPolicy, RunConfig]
     would at that point (``ExportedPolicy``, version = its update count, the spec of its
     stored configuration), and the run configuration it was trained with. Evaluates
     intermediate checkpoints of a run."""
-    from learner import make_agent
-    from deploy.runtime.config import ConfigError, apply_table
-
     path = Path(path)
     state = _read(path, "cpu")
     cfg = RunConfig()
