@@ -469,6 +469,11 @@ class Ingest:
         seen, lost, conflicting, gaps, rejected."""
         return _totals([*self.accounts.values(), self.retired], self.rejected)
 
+    def conflicting(self) -> int:
+        """Rows in the buffer that another sender forged on an actor's id (an undone
+        discontinuity), retired ids included."""
+        return self.retired.conflicting + sum(a.conflicting for a in self.accounts.values())
+
     def metrics(self) -> dict[str, int]:
         """Totals and per-actor figures for ``metrics/learner``."""
         values = self.totals()

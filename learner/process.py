@@ -262,9 +262,7 @@ class Learner:
         lc = self.cfg.learner
         if len(self.buffer) < self._warmup_target():
             return 0
-        ingest = self.ingest
-        forged = ingest.retired.conflicting + sum(a.conflicting
-                                                  for a in ingest.accounts.values())
+        forged = self.ingest.conflicting()
         allowed = int(lc.utd_ratio * (self.buffer.total_added - forged - lc.warmup_steps))
         return max(0, allowed - self.agent.updates)
 
