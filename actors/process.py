@@ -381,8 +381,10 @@ class Actor:
                 silent = now - self.throttle.last_receipt
             if silent >= RECEIPTS_SILENT_S and now - last_log >= 10.0:
                 log.warning("actor %d: held by the rate limiter for %.0f s and no receipts "
-                            "from the learner for %.0f s (is %s allowed by access "
-                            "control?)", self.id, now - t0, silent, self.keys.receipts)
+                            "from the learner for %.0f s (a learner compiling its first "
+                            "update is silent for up to a minute; if it goes on, is %s "
+                            "allowed by access control?)", self.id, now - t0, silent,
+                            self.keys.receipts)
                 last_log = now
             self._receipt.wait(0.05)
         if waited:

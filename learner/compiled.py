@@ -224,6 +224,9 @@ class _Compiled:
         if self._broken:
             return None
         t0 = time.perf_counter()
+        if self.compile_s is None:
+            log.info("%s: compiling the update graph (the first update: tens of seconds "
+                     "once, the learner is silent meanwhile)", fn.__name__)
         try:
             row, ok_q = _GRAPHS[fn](*args)
         except torch._dynamo.exc.BackendCompilerFailed as exc:
